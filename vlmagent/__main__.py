@@ -1,0 +1,3 @@
+from vlmagent.cli import main
+
+main()
