@@ -106,6 +106,159 @@ def env_options(image_size: int, fov: int, actions: str) -> dict[str, Any]:
     return {"image_size": image_size, "fov": fov, "actions": actions}
 
 
+# VLM policy options (zeroshot and train); the fields of vlmagent.agents.vlm.VLMConfig.
+ModelOpt = Annotated[
+    str | None,
+    typer.Option("--model", "-m", help="Hugging Face hub id or local model directory."),
+]
+ScoringOpt = Annotated[
+    str,
+    typer.Option(
+        "--scoring",
+        help="'prefix': shared-prefix KV cache (fast); 'full': one forward per action (reference).",
+    ),
+]
+ActionNormOpt = Annotated[
+    str,
+    typer.Option(
+        "--action-norm",
+        help="Action log-likelihood: 'sum' of its token log-probs (Eq. 1), or divided by its "
+        "'token' or 'word' count.",
+    ),
+]
+DtypeOpt = Annotated[
+    str, typer.Option("--dtype", help="auto (bf16 on CUDA, fp32 on CPU), bf16, fp32.")
+]
+DeviceOpt = Annotated[str, typer.Option("--device", help="auto, cpu or cuda.")]
+QuantizeOpt = Annotated[
+    str,
+    typer.Option("--quantize", help="auto (4bit on CUDA, none on CPU), 4bit (NF4), 8bit, none."),
+]
+LoraROpt = Annotated[int, typer.Option("--lora-r", help="LoRA rank.")]
+LoraAlphaOpt = Annotated[float, typer.Option("--lora-alpha", help="LoRA alpha.")]
+LoraDropoutOpt = Annotated[float, typer.Option("--lora-dropout", help="LoRA dropout.")]
+LoraTargetsOpt = Annotated[
+    str,
+    typer.Option(
+        "--lora-targets",
+        help="Comma-separated module names, a regex, or 'language' (the language model only).",
+    ),
+]
+NoImageOpt = Annotated[bool, typer.Option("--no-image", help="Ablation: leave the image out.")]
+NoTextOpt = Annotated[bool, typer.Option("--no-text", help="Ablation: leave the description out.")]
+StateTemplateOpt = Annotated[
+    str | None,
+    typer.Option("--state-template", help="State prompt with one {} for the description."),
+]
+ActionTemplateOpt = Annotated[
+    str | None,
+    typer.Option("--action-template", help="Action prompt with one {} for the action's text."),
+]
+TrustRemoteCodeOpt = Annotated[
+    bool, typer.Option("--trust-remote-code", help="Allow the model repo's own Python code.")
+]
+DryRunOpt = Annotated[
+    bool,
+    typer.Option(
+        "--dry-run",
+        help="Print the model family, parameter counts and weight memory, then exit "
+        "(works on a directory holding only config.json).",
+    ),
+]
+EpisodesOpt = Annotated[int, typer.Option("--episodes", help="Evaluation episodes.")]
+GreedyOpt = Annotated[bool, typer.Option("--greedy", help="Take the most likely action.")]
+
+
+def vlm_options(
+    model: str | None,
+    scoring: str,
+    action_norm: str,
+    dtype: str,
+    device: str,
+    quantize: str,
+    lora_r: int,
+    lora_alpha: float,
+    lora_dropout: float,
+    lora_targets: str,
+    no_image: bool,
+    no_text: bool,
+    state_template: str | None,
+    action_template: str | None,
+    trust_remote_code: bool,
+) -> dict[str, Any]:
+    """CLI values -> VLMConfig fields (None means: keep the config's default)."""
+    opts: dict[str, Any] = {
+        "model": model,
+        "scoring": scoring,
+        "action_norm": action_norm,
+        "dtype": dtype,
+        "device": device,
+        "quantize": quantize,
+        "lora_r": lora_r,
+        "lora_alpha": lora_alpha,
+        "lora_dropout": lora_dropout,
+        "lora_targets": lora_targets,
+        "use_image": not no_image,
+        "use_text": not no_text,
+        "state_template": state_template,
+        "action_template": action_template,
+        "trust_remote_code": trust_remote_code,
+    }
+    return {k: v for k, v in opts.items() if v is not None}
+
+
+def print_stats(console: Any, row: dict[str, Any], title: str) -> None:
+    """The results table zeroshot and eval print."""
+    from rich.table import Table
+
+    table = Table(title=title, title_justify="left")
+    for col in ("episodes", "mean return", "success rate", "mean length", "95% CI"):
+        table.add_column(col, justify="right")
+    table.add_row(
+        str(row["episodes"]),
+        f"{row['mean_return']:.3f} ± {row['std_return']:.3f}",
+        f"{row['success_rate']:.0%}",
+        f"{row['mean_length']:.1f}",
+        f"[{row['ci95_low']:.3f}, {row['ci95_high']:.3f}]",
+    )
+    console.print(table)
+
+
+def run_episodes(
+    agent: Any, env: str, episodes: int, seed: int, greedy: bool, env_opts: dict, quiet: bool
+) -> Any:
+    """evaluate() with a rich progress bar (none with ``quiet``)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from vlmagent.evaluate import evaluate
+
+    with Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("mean return {task.fields[mean]}"),
+        TimeElapsedColumn(),
+        disable=quiet,
+        transient=True,
+    ) as progress:
+        task = progress.add_task(f"{env}", total=episodes, mean="-")
+        total = [0.0]
+
+        def on_episode(done: int, ret: float, length: int) -> None:
+            total[0] += ret
+            progress.update(task, completed=done, mean=f"{total[0] / done:.3f}")
+
+        return evaluate(
+            agent,
+            env,
+            episodes=episodes,
+            seed=seed,
+            greedy=greedy,
+            env_options=env_opts,
+            on_episode=on_episode,
+        )
+
+
 # ------------------------------------------------------------------ describe
 @app.command(
     epilog=(
@@ -183,6 +336,136 @@ def _print_step(console: Any, rec: dict[str, Any]) -> None:
         typer.echo(rec["text"])
     if rec["image"]:
         typer.echo(f"image: {rec['image']}")
+
+
+# ------------------------------------------------------------------ zeroshot
+@app.command(
+    epilog=(
+        "Examples:\n\n"
+        "  vlmagent zeroshot --env fetch --model HuggingFaceM4/idefics-9b-instruct\n\n"
+        "  vlmagent zeroshot --env frozenlake --agent random --episodes 100 --json\n\n"
+        "  vlmagent zeroshot --env fetch --model ./my-model --dry-run --json"
+    )
+)
+@user_errors
+def zeroshot(
+    env: EnvOpt = "fetch",
+    agent: Annotated[
+        str, typer.Option("--agent", help="vlm (the untrained model) or random.")
+    ] = "vlm",
+    model: ModelOpt = None,
+    episodes: EpisodesOpt = 20,
+    seed: SeedOpt = 0,
+    greedy: GreedyOpt = False,
+    json_: JsonOpt = False,
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", help="Result folder (default: runs/zeroshot/ENV-AGENT-seedS)."),
+    ] = None,
+    dry_run: DryRunOpt = False,
+    scoring: ScoringOpt = "prefix",
+    action_norm: ActionNormOpt = "sum",
+    dtype: DtypeOpt = "auto",
+    device: DeviceOpt = "auto",
+    quantize: QuantizeOpt = "auto",
+    lora_r: LoraROpt = 64,
+    lora_alpha: LoraAlphaOpt = 16.0,
+    lora_dropout: LoraDropoutOpt = 0.0,
+    lora_targets: LoraTargetsOpt = "q_proj,k_proj,v_proj",
+    no_image: NoImageOpt = False,
+    no_text: NoTextOpt = False,
+    state_template: StateTemplateOpt = None,
+    action_template: ActionTemplateOpt = None,
+    trust_remote_code: TrustRemoteCodeOpt = False,
+    image_size: ImageSizeOpt = 224,
+    fov: FovOpt = 1,
+    actions: ActionsOpt = "macro",
+) -> None:
+    """Evaluate the untrained VLM (no PPO) or the random agent on fixed evaluation seeds."""
+    from vlmagent.envs import resolve
+
+    if episodes < 1:
+        raise VlmAgentError(f"--episodes must be >= 1, not {episodes}")
+    if agent not in ("vlm", "random"):
+        raise VlmAgentError(f"--agent must be 'vlm' or 'random' for zeroshot, not {agent!r}")
+    _, env = resolve(env)
+    env_opts = env_options(image_size, fov, actions)
+    opts = {}
+    if agent == "vlm":
+        opts = vlm_options(
+            model,
+            scoring,
+            action_norm,
+            dtype,
+            device,
+            quantize,
+            lora_r,
+            lora_alpha,
+            lora_dropout,
+            lora_targets,
+            no_image,
+            no_text,
+            state_template,
+            action_template,
+            trust_remote_code,
+        )
+    if dry_run:
+        if agent != "vlm":
+            raise VlmAgentError("--dry-run describes a VLM; use it with --agent vlm")
+        _dry_run(env, env_opts, opts, json_)
+        return
+    from vlmagent.agents import make_agent
+
+    console = _console()
+    with (
+        console.status("loading model...", spinner="dots")
+        if agent == "vlm" and not json_
+        else _nullcontext()
+    ):
+        policy = make_agent(agent, env=env, env_options=env_opts, **opts)
+    stats = run_episodes(policy, env, episodes, seed, greedy, env_opts, quiet=json_)
+    model_id = getattr(policy, "describe", lambda: {})().get("model") if agent == "vlm" else None
+    row = {
+        "kind": "zeroshot",
+        "env": env,
+        "agent": agent,
+        "model": model_id,
+        "seed": seed,
+        "greedy": greedy,
+        **stats.to_dict(),
+    }
+    out = out or Path("runs") / "zeroshot" / f"{env.replace('/', '_')}-{agent}-seed{seed}"
+    from vlmagent.fileio import write_json_atomic
+
+    write_json_atomic(out / "result.json", row)
+    if json_:
+        typer.echo(json.dumps(row))
+        return
+    print_stats(console, row, f"{env}: {agent} zero-shot ({model_id or 'uniform'})")
+    console.print(f"results: {out / 'result.json'}", highlight=False)
+
+
+def _nullcontext():
+    import contextlib
+
+    return contextlib.nullcontext()
+
+
+def _dry_run(env: str, env_opts: dict[str, Any], opts: dict[str, Any], json_: bool) -> None:
+    from vlmagent.agents.vlm import VLMConfig
+    from vlmagent.envs import action_names
+    from vlmagent.models import dry_run_report
+
+    report = dry_run_report(VLMConfig(**opts), len(action_names(env, **env_opts)))
+    if json_:
+        typer.echo(json.dumps(report))
+        return
+    from rich.table import Table
+
+    table = Table(title="dry run", show_header=False, title_justify="left")
+    for k, v in report.items():
+        table.add_row(k, f"{v:,}" if isinstance(v, int) else str(v))
+    _console().print(table)
 
 
 def main() -> None:

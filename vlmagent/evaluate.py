@@ -1,0 +1,155 @@
+"""Run an agent for whole episodes on fixed evaluation seeds; zeroshot, eval and the trainer's
+periodic evaluation all use this.
+
+Evaluation seeds are disjoint from training seeds: training resets its envs with small
+seeds (``seed + rank * num_envs + i``) and lets them run on, while episode ``i`` of an
+evaluation with seed ``s`` resets with ``EVAL_SEED_BASE + 1000 * s + i``. Each episode
+samples its actions from its own torch Generator seeded with its env seed, so results do
+not depend on how many episodes run side by side, and an evaluation neither reads nor
+disturbs the global RNG (a training run that evaluates stays exactly reproducible).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+#: First evaluation seed; far above any training seed.
+EVAL_SEED_BASE = 10_000_000
+
+
+def eval_seeds(seed: int, episodes: int) -> list[int]:
+    """The env seeds of an evaluation: the same for every agent given (seed, episodes)."""
+    return [EVAL_SEED_BASE + 1000 * int(seed) + i for i in range(int(episodes))]
+
+
+@dataclass
+class EpisodeStats:
+    """Per-episode results of an evaluation and their summary."""
+
+    returns: list[float]
+    lengths: list[int]
+    seeds: list[int] = field(default_factory=list)
+
+    @property
+    def episodes(self) -> int:
+        return len(self.returns)
+
+    @property
+    def mean_return(self) -> float:
+        return float(np.mean(self.returns)) if self.returns else float("nan")
+
+    @property
+    def std_return(self) -> float:
+        return float(np.std(self.returns)) if self.returns else float("nan")
+
+    @property
+    def success_rate(self) -> float:
+        """Fraction of episodes with a positive return (every env here rewards only success)."""
+        return float(np.mean([r > 0 for r in self.returns])) if self.returns else float("nan")
+
+    @property
+    def mean_length(self) -> float:
+        return float(np.mean(self.lengths)) if self.lengths else float("nan")
+
+    @property
+    def ci95(self) -> tuple[float, float]:
+        """Normal-approximation 95% confidence interval of the mean return."""
+        n = self.episodes
+        if n < 2:
+            return (self.mean_return, self.mean_return)
+        half = 1.96 * float(np.std(self.returns, ddof=1)) / math.sqrt(n)
+        return (self.mean_return - half, self.mean_return + half)
+
+    def to_dict(self) -> dict[str, Any]:
+        lo, hi = self.ci95
+        return {
+            "episodes": self.episodes,
+            "mean_return": self.mean_return,
+            "std_return": self.std_return,
+            "success_rate": self.success_rate,
+            "mean_length": self.mean_length,
+            "ci95_low": lo,
+            "ci95_high": hi,
+            "returns": [float(r) for r in self.returns],
+            "lengths": [int(n) for n in self.lengths],
+            "seeds": [int(s) for s in self.seeds],
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> EpisodeStats:
+        return cls(list(d["returns"]), list(d["lengths"]), list(d.get("seeds", [])))
+
+
+def evaluate(
+    agent: Any,
+    env_name: str,
+    *,
+    episodes: int = 20,
+    seed: int = 0,
+    greedy: bool = False,
+    env_options: dict[str, Any] | None = None,
+    num_envs: int = 4,
+    on_episode: Callable[[int, float, int], None] | None = None,
+) -> EpisodeStats:
+    """Run ``episodes`` episodes of ``agent`` on env ``env_name`` (seeds from :func:`eval_seeds`).
+
+    Up to ``num_envs`` episodes run side by side so batched agents (the VLM) score several
+    states per call; results are reported in seed order regardless. ``on_episode(done,
+    return, length)`` is called as episodes finish (for progress bars).
+    """
+    import torch
+
+    from vlmagent.envs import make_env
+
+    if episodes < 1:
+        raise ValueError("episodes must be >= 1")
+    seeds = eval_seeds(seed, episodes)
+    envs = [make_env(env_name, **(env_options or {})) for _ in range(min(num_envs, episodes))]
+    returns: dict[int, float] = {}
+    lengths: dict[int, int] = {}
+    pending = list(range(episodes))
+
+    def start(k: int) -> dict[str, Any]:
+        i = pending.pop(0)
+        obs, _ = envs[k].reset(seed=seeds[i])
+        rng = torch.Generator().manual_seed(seeds[i])
+        return {"episode": i, "obs": obs, "ret": 0.0, "len": 0, "rng": rng}
+
+    slots: list[dict[str, Any] | None] = [start(k) for k in range(len(envs))]
+    while any(s is not None for s in slots):
+        active = [k for k, s in enumerate(slots) if s is not None]
+        batch = {
+            "image": np.stack([slots[k]["obs"]["image"] for k in active]),
+            "text": [slots[k]["obs"]["text"] for k in active],
+        }
+        probs = agent.action_probs(batch).cpu()  # (B, A)
+        for row, k in enumerate(active):
+            slot = slots[k]
+            if greedy:
+                a = int(probs[row].argmax())
+            else:
+                a = int(torch.multinomial(probs[row], 1, generator=slot["rng"]))
+            obs, reward, terminated, truncated, _ = envs[k].step(a)
+            slot["ret"] += float(reward)
+            slot["len"] += 1
+            slot["obs"] = obs
+            if terminated or truncated:
+                returns[slot["episode"]] = slot["ret"]
+                lengths[slot["episode"]] = slot["len"]
+                if on_episode is not None:
+                    on_episode(len(returns), slot["ret"], slot["len"])
+                slots[k] = start(k) if pending else None
+    for env in envs:
+        env.close()
+    order = range(episodes)
+    return EpisodeStats([returns[i] for i in order], [lengths[i] for i in order], seeds)
+
+
+def summary_row(stats: EpisodeStats, **extra: Any) -> dict[str, Any]:
+    """The JSON object zeroshot and eval print: ``extra`` (env, agent, model, ...) + stats."""
+    return {**extra, **stats.to_dict()}
