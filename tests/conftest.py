@@ -6,3 +6,29 @@ os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("MPLBACKEND", "Agg")
+
+
+# --- tiny local models (vlmagent.models.tiny), built once per session -------------
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def tiny_model_dir(tmp_path_factory):
+    """``tiny_model_dir(family="idefics") -> Path``: a tiny random model directory,
+    built on first use and shared by the whole session (load it with ``--model DIR``)."""
+    built = {}
+
+    def get(family: str = "idefics"):
+        if family not in built:
+            from vlmagent.models.tiny import build_tiny_model
+
+            built[family] = build_tiny_model(family, tmp_path_factory.mktemp(f"tiny-{family}"))
+        return built[family]
+
+    return get
+
+
+@pytest.fixture(scope="session")
+def tiny_idefics_dir(tiny_model_dir):
+    """The tiny Idefics v1 (the paper's model class) directory."""
+    return tiny_model_dir("idefics")

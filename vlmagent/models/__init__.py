@@ -1,0 +1,37 @@
+"""Model loading (hub id / local dir), families, LoRA, quantization, tiny builders.
+
+Kept import-light (the CLI imports it): everything is re-exported lazily.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+_EXPORTS = {
+    "LoadedModel": "vlmagent.models.loading",
+    "load_model": "vlmagent.models.loading",
+    "load_config": "vlmagent.models.loading",
+    "resolve_model_path": "vlmagent.models.loading",
+    "Family": "vlmagent.models.families",
+    "FAMILIES": "vlmagent.models.families",
+    "family_for_model_type": "vlmagent.models.families",
+    "build_tiny_model": "vlmagent.models.tiny",
+    "TINY_FAMILIES": "vlmagent.models.tiny",
+}
+
+__all__ = [*_EXPORTS, "dry_run_report"]
+
+
+def dry_run_report(cfg: Any, num_actions: int) -> dict[str, Any]:
+    """See :func:`vlmagent.agents.vlm.dry_run_report`."""
+    from vlmagent.agents.vlm import dry_run_report as report
+
+    return report(cfg, num_actions)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        import importlib
+
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module 'vlmagent.models' has no attribute {name!r}")

@@ -1,0 +1,277 @@
+"""The VLM policy: softmax over actions of each action prompt's log-likelihood (Eq. 1).
+
+``policy(obs)`` returns the action log-likelihoods (after ``action_norm``) as the
+logits, and the value head's estimate. Departures from a textbook actor-critic:
+
+- The actor is a frozen (optionally 4-bit) VLM with LoRA adapters; the critic is an
+  fp32 MLP (hidden -> 1024 -> 512 -> 1) on the hidden state of the state prompt's last
+  token, taken from the same forward pass as the scores (see :mod:`vlmagent.scoring`).
+  The value loss trains the adapters too (a shared trunk, as CleanRL's Atari agent).
+- The base model always stays in eval mode, even under ``agent.train()``: dropout in
+  a pretrained model would make the rollout's and the update's log-probabilities
+  differ for no reason. LoRA dropout defaults to 0. The 4-bit CPU trap (zero LoRA
+  gradients after an eval-mode no-grad forward) is defused at load time instead
+  (:func:`vlmagent.models.quant.defuse_cpu_4bit`), and a test checks it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from vlmagent.agents.base import Agent, Obs
+from vlmagent.errors import VlmAgentError
+from vlmagent.models.loading import LoadedModel, load_model
+from vlmagent.prompts import DEFAULT_ACTION_TEMPLATE, DEFAULT_STATE_TEMPLATE, PromptBuilder
+from vlmagent.scoring import ActionScorer
+
+#: The paper's model.
+DEFAULT_MODEL = "HuggingFaceM4/idefics-9b-instruct"
+VALUE_HEAD_FILE = "value_head.safetensors"
+
+
+@dataclass
+class VLMConfig:
+    """Everything needed to build (and rebuild) a VLM agent."""
+
+    model: str = DEFAULT_MODEL
+    """Hugging Face hub id or local model directory."""
+    scoring: str = "prefix"
+    """``prefix`` (shared-prefix KV cache, default) or ``full`` (one forward per prompt)."""
+    action_norm: str = "sum"
+    """``sum`` (Eq. 1), ``token`` or ``word`` (divide by the action's token/word count)."""
+    dtype: str = "auto"
+    """``auto`` (bf16 on CUDA, fp32 on CPU), ``bf16``, ``fp16`` or ``fp32``."""
+    device: str = "auto"
+    """``auto`` (CUDA when available), ``cpu`` or ``cuda``."""
+    quantize: str = "auto"
+    """``auto`` (4bit on CUDA, none on CPU), ``4bit`` (NF4), ``8bit`` or ``none``."""
+    lora_r: int = 64
+    """LoRA rank (the paper's 64)."""
+    lora_alpha: float = 16
+    """LoRA scaling numerator (the paper's 16)."""
+    lora_dropout: float = 0.0
+    """LoRA dropout (the paper's 0)."""
+    lora_targets: str = "q_proj,k_proj,v_proj"
+    """Module names (comma-separated), a regex, or ``language`` (language model only)."""
+    use_image: bool = True
+    """Give the model the image (``--no-image`` ablation turns it off)."""
+    use_text: bool = True
+    """Give the model the description (``--no-text`` ablation turns it off)."""
+    state_template: str = DEFAULT_STATE_TEMPLATE
+    """State prompt; ``{}`` is replaced by the environment's description."""
+    action_template: str = DEFAULT_ACTION_TEMPLATE
+    """Action prompt; ``{}`` is replaced by each action's name."""
+    trust_remote_code: bool = False
+    """Allow custom modelling code from the hub (off unless asked)."""
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> VLMConfig:
+        known = {f for f in cls.__dataclass_fields__}
+        return cls(**{k: v for k, v in data.items() if k in known})
+
+
+def value_head_parameters(hidden: int) -> int:
+    """Parameter count of :class:`ValueHead` (without building it)."""
+    return hidden * 1024 + 1024 + 1024 * 512 + 512 + 512 + 1
+
+
+class ValueHead(nn.Module):
+    """hidden -> 1024 -> 512 -> 1, fp32."""
+
+    def __init__(self, hidden: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(hidden, 1024), nn.Tanh(), nn.Linear(1024, 512), nn.Tanh(),
+            nn.Linear(512, 1),
+        )
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        return self.net(h.float()).squeeze(-1)
+
+
+class VLMAgent(Agent):
+    """A VLM with LoRA adapters and a value head, behind the one agent interface."""
+
+    kind = "vlm"
+
+    def __init__(self, loaded: LoadedModel, action_names: Sequence[str], cfg: VLMConfig,
+                 *, seed: int = 0) -> None:
+        from vlmagent.models.lora import apply_lora
+
+        super().__init__(action_names)
+        if not self.action_names:
+            raise VlmAgentError("a VLM agent needs at least one action")
+        self.cfg = cfg
+        self.family = loaded.family
+        self.source = loaded.source
+        self.loaded = loaded
+        self.peft_model = apply_lora(
+            loaded.model, loaded.family, r=cfg.lora_r, alpha=cfg.lora_alpha,
+            dropout=cfg.lora_dropout, targets=cfg.lora_targets,
+        )
+        self.prompts = PromptBuilder(
+            loaded.processor, loaded.family, state_template=cfg.state_template,
+            action_template=cfg.action_template, use_image=cfg.use_image,
+            use_text=cfg.use_text,
+        )
+        self.scorer = ActionScorer(
+            self.peft_model, loaded.processor, loaded.family, self.prompts,
+            mode=cfg.scoring, action_norm=cfg.action_norm,
+        )
+        # The value head's init does not depend on what ran before in the process.
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            self.value_head = ValueHead(self.scorer.hidden_size)
+        self.value_head.to(loaded.device)
+        self.peft_model.eval()
+
+    @classmethod
+    def from_config(cls, cfg: VLMConfig, action_names: Sequence[str], *, seed: int = 0
+                    ) -> VLMAgent:
+        """Load ``cfg.model`` and build the agent."""
+        loaded = load_model(cfg.model, dtype=cfg.dtype, device=cfg.device,
+                            quantize=cfg.quantize, trust_remote_code=cfg.trust_remote_code)
+        return cls(loaded, action_names, cfg, seed=seed)
+
+    @classmethod
+    def from_description(cls, description: dict[str, Any]) -> VLMAgent:
+        """Rebuild from :meth:`describe` output (a checkpoint's ``vlmagent.json``)."""
+        if "config" not in description or "action_names" not in description:
+            raise VlmAgentError("the VLM agent description lacks 'config' or 'action_names'")
+        return cls.from_config(VLMConfig.from_dict(description["config"]),
+                               description["action_names"])
+
+    # ------------------------------------------------------------------ modes
+    def train(self, mode: bool = True) -> VLMAgent:
+        super().train(mode)
+        self.peft_model.eval()  # see the module docstring
+        return self
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.value_head.parameters()).device
+
+    # ------------------------------------------------------------------ policy
+    def action_prompts(self, text: str) -> list[str]:
+        """The full text of each action's prompt for one description."""
+        return [p.text for p in self.prompts.build(text, self.action_names)]
+
+    def _score(self, obs: Obs):
+        texts = list(obs["text"])
+        images = obs.get("image") if self.prompts.use_image else None
+        if self.prompts.use_image and images is None:
+            raise VlmAgentError("this agent uses images but the observation has none")
+        return self.scorer.score(images, texts, self.action_names)
+
+    def action_log_likelihoods(self, obs: Obs) -> torch.Tensor:
+        """(B, A) log-likelihood of each action prompt, after ``action_norm``."""
+        return self._score(obs).log_likelihoods
+
+    def policy(self, obs: Obs) -> tuple[torch.Tensor, torch.Tensor]:
+        out = self._score(obs)
+        return out.log_likelihoods, self.value_head(out.value_hidden)
+
+    # ------------------------------------------------------------------ training
+    def trainable_groups(self) -> dict[str, list[nn.Parameter]]:
+        from vlmagent.models.lora import lora_parameters
+
+        return {"policy": lora_parameters(self.peft_model),
+                "value": list(self.value_head.parameters())}
+
+    def save_weights(self, directory: Path) -> None:
+        """peft adapter (``adapter_config.json`` + ``adapter_model.safetensors``) and
+        ``value_head.safetensors``."""
+        from safetensors.torch import save_file
+
+        from vlmagent.models.lora import save_adapter
+
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        save_adapter(self.peft_model, directory)
+        state = {k: v.detach().cpu().contiguous() for k, v in self.value_head.state_dict().items()}
+        save_file(state, str(directory / VALUE_HEAD_FILE))
+
+    def load_weights(self, directory: Path) -> None:
+        from safetensors.torch import load_file
+
+        from vlmagent.models.lora import load_adapter
+
+        directory = Path(directory)
+        load_adapter(self.peft_model, directory)
+        path = directory / VALUE_HEAD_FILE
+        if not path.is_file():
+            raise VlmAgentError(f"no value head in {directory} ({VALUE_HEAD_FILE} missing)")
+        self.value_head.load_state_dict(load_file(str(path), device=str(self.device)))
+
+    def describe(self) -> dict[str, Any]:
+        cfg = asdict(self.cfg)
+        return {
+            "kind": self.kind,
+            "action_names": self.action_names,
+            "model": self.source,
+            "family": self.family.name,
+            "config": cfg,
+            **{k: cfg[k] for k in ("scoring", "action_norm", "lora_r", "lora_alpha",
+                                   "lora_dropout", "lora_targets", "use_image", "use_text",
+                                   "state_template", "action_template", "quantize",
+                                   "dtype", "device")},
+            "resolved": {"device": str(self.loaded.device), "dtype": str(self.loaded.dtype),
+                         "quantize": self.loaded.quantize},
+            "chat_template": self.prompts.describe()["chat_template"],
+            "hidden_size": self.scorer.hidden_size,
+        }
+
+
+def dry_run_report(cfg: VLMConfig, num_actions: int) -> dict[str, Any]:
+    """Parameter counts and weight memory of the agent ``cfg`` describes, without weights.
+
+    Works on a directory holding only ``config.json``: the model is built on the meta
+    device (accelerate's ``init_empty_weights``), so nothing is downloaded or allocated.
+    ``weight_bytes`` = base weights at the chosen quantization (see
+    :func:`vlmagent.models.quant.weight_bytes`) + LoRA and value head in fp32.
+    ``num_actions`` does not change the counts (the policy has no per-action weights);
+    it is reported for completeness.
+    """
+    from accelerate import init_empty_weights
+    from transformers import AutoModelForCausalLM, AutoModelForImageTextToText
+
+    from vlmagent.models.families import family_for_model_type
+    from vlmagent.models.loading import load_config
+    from vlmagent.models.lora import apply_lora, count_lora_parameters
+    from vlmagent.models.quant import resolve_device, resolve_dtype, resolve_quantize, weight_bytes
+
+    config, source, _ = load_config(cfg.model, trust_remote_code=cfg.trust_remote_code)
+    family = family_for_model_type(getattr(config, "model_type", None))
+    dev = resolve_device(cfg.device) if cfg.device != "auto" else resolve_device("auto")
+    dtype = resolve_dtype(cfg.dtype, dev)
+    quant = resolve_quantize(cfg.quantize, dev)
+    cls = AutoModelForImageTextToText if family.is_vlm else AutoModelForCausalLM
+    with init_empty_weights():
+        base = cls.from_config(config, trust_remote_code=cfg.trust_remote_code)
+        base_params = sum(p.numel() for p in base.parameters())
+        base_bytes = weight_bytes(base, quant, dtype)
+        peft_model = apply_lora(base, family, r=cfg.lora_r, alpha=cfg.lora_alpha,
+                                dropout=cfg.lora_dropout, targets=cfg.lora_targets)
+        lora = count_lora_parameters(peft_model)
+    text_cfg = config.get_text_config() if hasattr(config, "get_text_config") else config
+    hidden = int(text_cfg.hidden_size)
+    value = value_head_parameters(hidden)
+    return {
+        "family": family.name,
+        "model": source,
+        "total_params": base_params + lora + value,
+        "trainable_params": lora + value,
+        "lora_params": lora,
+        "value_head_params": value,
+        "weight_bytes": base_bytes + 4 * (lora + value),
+        "quantize": quant,
+        "dtype": str(dtype).replace("torch.", ""),
+        "num_actions": num_actions,
+    }
+

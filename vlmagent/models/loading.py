@@ -1,0 +1,234 @@
+"""Load a model + processor from a Hugging Face hub id or a local directory.
+
+Departures from a plain ``from_pretrained``:
+- The hub is checked BEFORE any heavy load, with one short request and no retries:
+  offline (``HF_HUB_OFFLINE=1`` or an unreachable hub) and not in the local cache is
+  a one-line :class:`VlmAgentError` within seconds instead of minutes of retries
+  (huggingface_hub retries each file about 5 times with back-off).
+- The family comes from ``config.model_type`` (see :mod:`vlmagent.models.families`);
+  an unknown one is an error naming the supported families.
+- The base model is frozen (``requires_grad_(False)``): only LoRA and the value head
+  train. 4-bit on CPU gets the packed-kernel trap defused (see :mod:`.quant`).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import urllib.error
+import urllib.request
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from vlmagent.errors import VlmAgentError
+from vlmagent.models.families import Family, family_for_model_type
+from vlmagent.models.quant import (
+    defuse_cpu_4bit,
+    quantization_config,
+    resolve_device,
+    resolve_dtype,
+    resolve_quantize,
+)
+
+#: Seconds the one hub probe may take before the hub counts as unreachable.
+HUB_PROBE_TIMEOUT_S = 5.0
+_REPO_ID = re.compile(r"^[A-Za-z0-9][\w.\-]*(/[\w.\-]+)?$")
+
+
+@dataclass
+class LoadedModel:
+    """A loaded, frozen base model and what was decided while loading it."""
+
+    model: Any
+    #: A processor for VLMs, a tokenizer for text-only LMs.
+    processor: Any
+    family: Family
+    device: Any
+    dtype: Any
+    #: The directory or hub id the weights came from.
+    source: str
+    quantize: str = "none"
+
+    @property
+    def is_vlm(self) -> bool:
+        return self.family.is_vlm
+
+    @property
+    def tokenizer(self) -> Any:
+        return getattr(self.processor, "tokenizer", self.processor)
+
+
+def resolve_model_path(model: str | os.PathLike | None) -> str:
+    """The directory or hub id behind a ``--model`` value.
+
+    The one place where special names will map to bundled models; for now a name is
+    a local directory when one exists, else a hub id.
+    """
+    if model is None or str(model).strip() == "":
+        raise VlmAgentError("no model given: pass --model with a hub id or a local directory")
+    text = os.path.expanduser(str(model))
+    if Path(text).is_dir():
+        if not (Path(text) / "config.json").is_file():
+            raise VlmAgentError(f"model directory {text} has no config.json")
+        return str(Path(text).resolve())
+    # A hub id is "name" or "owner/name"; anything else path-like is a missing dir.
+    if text.startswith((".", "/", "~")) or text.count("/") > 1 or Path(text).exists():
+        raise VlmAgentError(f"model directory {text} does not exist")
+    if not _REPO_ID.match(text):
+        raise VlmAgentError(f"{text!r} is neither a local directory nor a hub id (owner/name)")
+    return text
+
+
+def _hub_offline() -> bool:
+    from huggingface_hub import constants
+
+    return bool(constants.HF_HUB_OFFLINE)
+
+
+def _in_cache(repo_id: str) -> bool:
+    from huggingface_hub import try_to_load_from_cache
+
+    return isinstance(try_to_load_from_cache(repo_id, "config.json"), str)
+
+
+def _probe_hub(repo_id: str, timeout: float = HUB_PROBE_TIMEOUT_S) -> str:
+    """``"ok"``, ``"missing"`` (404/401/403: no such repo, or gated) or ``"unreachable"``."""
+    from huggingface_hub import constants
+
+    url = f"{constants.ENDPOINT.rstrip('/')}/api/models/{repo_id}"
+    headers = {}
+    token = os.environ.get("HF_TOKEN")
+    if token:
+        headers["Authorization"] = f"Bearer {token}"
+    try:
+        urllib.request.urlopen(urllib.request.Request(url, method="HEAD", headers=headers),
+                               timeout=timeout)
+        return "ok"
+    except urllib.error.HTTPError as err:
+        return "missing" if err.code in (401, 403, 404) else "unreachable"
+    except (urllib.error.URLError, OSError, ValueError):
+        return "unreachable"
+
+
+def hub_files_only(source: str) -> bool:
+    """Whether ``source`` must be loaded with ``local_files_only=True``.
+
+    Local directories: yes. Hub ids: only if offline but cached. Raises a one-line
+    :class:`VlmAgentError` when a hub id can be neither downloaded nor found cached.
+    """
+    if Path(source).is_dir():
+        return True
+    if _hub_offline():
+        if _in_cache(source):
+            return True
+        raise VlmAgentError(
+            f"model {source} is not in the local cache and the hub is offline "
+            "(HF_HUB_OFFLINE=1): download it first or pass a local directory"
+        )
+    status = _probe_hub(source)
+    if status == "ok":
+        return False
+    if _in_cache(source):
+        return True
+    if status == "missing":
+        raise VlmAgentError(
+            f"model {source} was not found on the Hugging Face hub (or it is gated: "
+            "log in first): check the id or pass a local directory"
+        )
+    raise VlmAgentError(
+        f"cannot reach the Hugging Face hub for {source}: download it first or pass "
+        "a local directory"
+    )
+
+
+def load_config(model: str | os.PathLike | None, *, trust_remote_code: bool = False
+                ) -> tuple[Any, str, bool]:
+    """``(config, source, local_files_only)`` for a ``--model`` value, without weights."""
+    from transformers import AutoConfig
+
+    source = resolve_model_path(model)
+    local_only = hub_files_only(source)
+    try:
+        config = AutoConfig.from_pretrained(
+            source, local_files_only=local_only, trust_remote_code=trust_remote_code
+        )
+    except ValueError as err:
+        msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+        if "trust_remote_code" in str(err):
+            raise VlmAgentError(
+                f"model {source} needs custom code: pass --trust-remote-code if you trust it"
+            ) from err
+        raise VlmAgentError(f"cannot read the config of {source}: {msg}") from err
+    except OSError as err:
+        raise VlmAgentError(f"cannot read the config of {source}: {str(err).splitlines()[0]}"
+                            ) from err
+    return config, source, local_only
+
+
+def load_model(
+    model: str | os.PathLike | None,
+    *,
+    dtype: str = "auto",
+    device: str = "auto",
+    quantize: str = "auto",
+    trust_remote_code: bool = False,
+) -> LoadedModel:
+    """Load a frozen base model and its processor (VLM) or tokenizer (text LM)."""
+    from transformers import (
+        AutoModelForCausalLM,
+        AutoModelForImageTextToText,
+        AutoProcessor,
+        AutoTokenizer,
+    )
+
+    config, source, local_only = load_config(model, trust_remote_code=trust_remote_code)
+    family = family_for_model_type(getattr(config, "model_type", None))
+    dev = resolve_device(device)
+    torch_dtype = resolve_dtype(dtype, dev)
+    quant = resolve_quantize(quantize, dev)
+    qconfig = quantization_config(quant)
+
+    kwargs: dict[str, Any] = dict(
+        config=config,
+        dtype=torch_dtype,
+        local_files_only=local_only,
+        trust_remote_code=trust_remote_code,
+    )
+    if qconfig is not None:
+        kwargs["quantization_config"] = qconfig
+        kwargs["device_map"] = {"": str(dev)}
+    cls = AutoModelForImageTextToText if family.is_vlm else AutoModelForCausalLM
+    try:
+        hf_model = cls.from_pretrained(source, **kwargs)
+        if family.is_vlm:
+            processor = AutoProcessor.from_pretrained(
+                source, local_files_only=local_only, trust_remote_code=trust_remote_code
+            )
+        else:
+            processor = AutoTokenizer.from_pretrained(
+                source, local_files_only=local_only, trust_remote_code=trust_remote_code
+            )
+    except ImportError as err:
+        raise VlmAgentError(f"cannot load {source}: {str(err).splitlines()[0]}") from err
+    except OSError as err:
+        raise VlmAgentError(f"cannot load {source}: {str(err).splitlines()[0]}") from err
+    if qconfig is None:
+        hf_model.to(dev)
+    elif quant == "4bit" and dev.type == "cpu":
+        defuse_cpu_4bit(hf_model)
+    hf_model.requires_grad_(False)
+    tok = getattr(processor, "tokenizer", processor)
+    if not getattr(tok, "is_fast", False):
+        raise VlmAgentError(
+            f"model {source} has no fast tokenizer; scoring needs character offsets"
+        )
+    return LoadedModel(
+        model=hf_model,
+        processor=processor,
+        family=family,
+        device=dev,
+        dtype=torch_dtype,
+        source=source,
+        quantize=quant,
+    )

@@ -1,0 +1,174 @@
+"""PPO hyperparameters: one frozen dataclass and named presets per agent kind.
+
+Configs are never mutated at run time: derive variants with ``dataclasses.replace``
+(which re-runs the validation in ``__post_init__``). Step counts (``total_steps``,
+``eval_every``, ``checkpoint_every``) are environment steps summed over all envs and all
+processes, CleanRL's ``global_step``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+from vlmagent.errors import VlmAgentError
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """Everything the PPO loop needs besides the agent and the env."""
+
+    total_steps: int = 100_000
+    """Environment steps to train for (all envs, all processes)."""
+    num_envs: int = 8
+    """Parallel envs per process (one SyncVectorEnv)."""
+    num_steps: int = 128
+    """Steps per env in one rollout; a rollout has ``num_envs * num_steps`` samples."""
+    gamma: float = 0.99
+    """Discount factor."""
+    gae_lambda: float = 0.95
+    """GAE lambda."""
+    clip_coef: float = 0.2
+    """Surrogate clipping range (also the value clipping range)."""
+    clip_vloss: bool = True
+    """Clip the value loss around the rollout's values (PPO2)."""
+    update_epochs: int = 4
+    """Passes over each rollout."""
+    num_minibatches: int = 4
+    """Minibatches per epoch; one optimizer step each."""
+    grad_accum: int = 1
+    """Micro-batches each minibatch is split into (gradients accumulated, then one
+    optimizer step). Only saves memory: the update is the same as with 1."""
+    ent_coef: float = 0.01
+    """Weight of the entropy bonus."""
+    vf_coef: float = 0.5
+    """Weight of the value loss."""
+    max_grad_norm: float = 0.5
+    """Global gradient-norm clip over all trained parameters."""
+    target_kl: float | None = None
+    """Stop the epochs of an update early once the mean approx KL exceeds this."""
+    lr: float = 1e-4
+    """Learning rate of the "policy" group (LoRA adapters / CNN trunk and actor)."""
+    value_lr: float = 1e-4
+    """Learning rate of the "value" group (value head / critic)."""
+    adam_eps: float = 1e-5
+    """Adam epsilon (CleanRL's 1e-5, not PyTorch's 1e-8)."""
+    anneal_lr: bool = True
+    """Decay both learning rates linearly to 0 over the run."""
+    norm_adv: bool = True
+    """Normalize advantages per minibatch."""
+    seed: int = 1
+    """Seed of torch/numpy/random and of the env resets (``seed + i`` for env i)."""
+    eval_every: int = 0
+    """Evaluate every this many steps on held-out seeds (0: never)."""
+    eval_episodes: int = 10
+    """Episodes per periodic evaluation."""
+    eval_seed: int = 0
+    """Seed of the periodic evaluations; ``vlmagent.evaluate`` derives held-out env seeds
+    from it, disjoint from the training seeds."""
+    eval_greedy: bool = False
+    """Evaluate with the most likely action instead of sampling."""
+    checkpoint_every: int = 0
+    """Save ``checkpoints/step-N/`` every this many steps (0: only the final one)."""
+
+    def __post_init__(self) -> None:
+        positive = (
+            "total_steps",
+            "num_envs",
+            "num_steps",
+            "update_epochs",
+            "num_minibatches",
+            "grad_accum",
+        )
+        for name in positive:
+            if int(getattr(self, name)) < 1:
+                raise VlmAgentError(f"{name} must be at least 1, not {getattr(self, name)}")
+        for name in ("eval_every", "checkpoint_every", "eval_episodes"):
+            if int(getattr(self, name)) < 0:
+                raise VlmAgentError(f"{name} must not be negative, not {getattr(self, name)}")
+        if not 0 <= self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
+            raise VlmAgentError("gamma and gae_lambda must be in [0, 1]")
+        for name in ("clip_coef", "lr", "value_lr", "max_grad_norm"):
+            if getattr(self, name) <= 0:
+                raise VlmAgentError(f"{name} must be positive, not {getattr(self, name)}")
+        if self.ent_coef < 0 or self.vf_coef < 0:
+            raise VlmAgentError("ent_coef and vf_coef must not be negative")
+
+    @property
+    def batch_size(self) -> int:
+        """Samples per rollout in one process."""
+        return self.num_envs * self.num_steps
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PPOConfig:
+        """Inverse of :meth:`to_dict`; unknown keys are an error (a newer config file)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise VlmAgentError(f"unknown PPO config keys: {', '.join(unknown)}")
+        return cls(**data)
+
+
+#: The paper's settings (Bonetta et al. 2024) for the VLM agent.
+_PAPER = PPOConfig(
+    total_steps=400_000,
+    num_envs=4,
+    num_steps=128,
+    gamma=0.99,
+    gae_lambda=0.95,
+    clip_coef=0.1,
+    update_epochs=1,
+    num_minibatches=128,
+    grad_accum=4,
+    ent_coef=0.01,
+    vf_coef=0.5,
+    max_grad_norm=0.5,
+    lr=1e-5,
+    value_lr=1e-5,
+    anneal_lr=False,
+)
+
+PRESETS: dict[str, dict[str, PPOConfig]] = {
+    "vlm": {
+        "paper": _PAPER,
+        # CPU-sized: short rollouts so an update comes every few minutes on two cores;
+        # larger learning rates than the paper's because the run is 100x shorter.
+        "default": dataclasses.replace(
+            _PAPER,
+            total_steps=4096,
+            num_envs=2,
+            num_steps=32,
+            num_minibatches=8,
+            grad_accum=2,
+            lr=1e-4,
+            value_lr=1e-4,
+        ),
+    },
+    "cnn": {
+        # CleanRL's ppo.py defaults with the issue's lr 1e-4 and 100k steps.
+        "default": PPOConfig(),
+        # The paper's PPO settings with the CNN baseline's learning rate.
+        "paper": dataclasses.replace(_PAPER, lr=1e-4, value_lr=1e-4),
+    },
+}
+# Agents without trainable weights run the CNN's loop settings (nothing is updated).
+PRESETS["random"] = PRESETS["cnn"]
+
+
+def preset_names(agent_kind: str) -> list[str]:
+    """Preset names available for ``agent_kind``."""
+    return list(PRESETS.get(agent_kind, PRESETS["cnn"]))
+
+
+def preset(name: str, agent_kind: str = "vlm") -> PPOConfig:
+    """The named preset ("default" or "paper") for an agent kind ("vlm", "cnn", ...)."""
+    table = PRESETS.get(agent_kind, PRESETS["cnn"])
+    if name not in table:
+        raise VlmAgentError(
+            f"unknown preset {name!r} for agent {agent_kind!r}; known: {', '.join(table)}"
+        )
+    return table[name]

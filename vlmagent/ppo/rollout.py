@@ -1,0 +1,254 @@
+"""Rollout collection: step the vector env with ``agent.act``, keep everything PPO needs.
+
+Departures from CleanRL's inline rollout:
+
+- The buffer keeps the observation dict as the env gives it, text included (VLM agents
+  score prompts built from the text), not just an image tensor.
+- Episode statistics are counted here, per env, from rewards and done flags, instead of
+  read from a ``RecordEpisodeStatistics`` wrapper; the reward-0 autoreset step of
+  gymnasium's next-step autoreset is not part of any episode.
+- :class:`EnvRunner` records, per env, how its current episode started (the reset seed,
+  or the env RNG's state just before the autoreset) and the actions taken since. That is
+  the envs' whole state, so a checkpoint can rebuild them exactly by replaying at most
+  one episode (no pickled env objects). It relies on the env's randomness coming from
+  ``env.unwrapped.np_random`` alone, which holds for FrozenLake and MiniGrid/BabyAI;
+  a fingerprint of the observation checks the replay.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from vlmagent.agents.base import Agent, Obs
+from vlmagent.errors import VlmAgentError
+from vlmagent.ppo.gae import valid_mask
+
+
+@dataclass
+class Episode:
+    """One finished episode."""
+
+    ret: float
+    length: int
+
+    @property
+    def success(self) -> bool:
+        # The project's definition: any positive return (MiniGrid and FrozenLake only
+        # pay on success).
+        return self.ret > 0
+
+
+def _fingerprint(obs: dict[str, Any]) -> str:
+    h = hashlib.sha1()
+    for key in sorted(obs):
+        value = obs[key]
+        h.update(key.encode())
+        h.update(
+            value.encode() if isinstance(value, str) else np.ascontiguousarray(value).tobytes()
+        )
+    return h.hexdigest()
+
+
+def _single(obs: Obs, i: int) -> dict[str, Any]:
+    return {k: v[i] for k, v in obs.items()}
+
+
+class EnvRunner:
+    """A SyncVectorEnv with episode bookkeeping and an exact, replay-based state.
+
+    ``next_obs`` is the batched observation the next action is taken from; ``next_done``
+    (N,) says which envs finished on the last step, i.e. whose next step is gymnasium's
+    autoreset step (action ignored, reward 0).
+    """
+
+    def __init__(self, envs: gym.vector.SyncVectorEnv, seeds: Sequence[int]) -> None:
+        if envs.autoreset_mode != gym.vector.AutoresetMode.NEXT_STEP:
+            raise ValueError("EnvRunner needs a vector env with next-step autoreset")
+        self.envs = envs
+        self.num_envs = envs.num_envs
+        self.seeds = [int(s) for s in seeds]
+        self.next_obs, _ = envs.reset(seed=self.seeds)
+        self.next_done = np.zeros(self.num_envs, dtype=bool)
+        self.ep_return = np.zeros(self.num_envs, dtype=np.float64)
+        self.ep_length = np.zeros(self.num_envs, dtype=np.int64)
+        # How each env's current episode began, and how the next one will.
+        self._start: list[dict[str, Any]] = [{"seed": s} for s in self.seeds]
+        self._next_start: list[dict[str, Any] | None] = [None] * self.num_envs
+        self._actions: list[list[int]] = [[] for _ in range(self.num_envs)]
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[Episode]]:
+        """Step all envs; returns (rewards, terminated, truncated, finished episodes)."""
+        autoreset = self.next_done.copy()
+        obs, rewards, terminated, truncated, _info = self.envs.step(actions)
+        finished: list[Episode] = []
+        for i in range(self.num_envs):
+            if autoreset[i]:
+                # This step reset env i; its action was ignored.
+                self._start[i] = self._next_start[i]
+                self._next_start[i] = None
+                self._actions[i] = []
+                continue
+            self._actions[i].append(int(actions[i]))
+            self.ep_return[i] += float(rewards[i])
+            self.ep_length[i] += 1
+            if terminated[i] or truncated[i]:
+                finished.append(Episode(float(self.ep_return[i]), int(self.ep_length[i])))
+                self.ep_return[i] = 0.0
+                self.ep_length[i] = 0
+                # The autoreset on the next step draws the new episode from this state.
+                rng = self.envs.envs[i].unwrapped.np_random
+                self._next_start[i] = {"rng": copy.deepcopy(rng.bit_generator.state)}
+        self.next_obs = obs
+        self.next_done = np.logical_or(terminated, truncated)
+        return rewards, terminated, truncated, finished
+
+    def state_dict(self) -> dict[str, Any]:
+        """Plain Python data (safe for ``torch.load(weights_only=True)``)."""
+        return {
+            "seeds": list(self.seeds),
+            "start": copy.deepcopy(self._start),
+            "next_start": copy.deepcopy(self._next_start),
+            "actions": [list(a) for a in self._actions],
+            "next_done": [bool(d) for d in self.next_done],
+            "ep_return": [float(r) for r in self.ep_return],
+            "ep_length": [int(n) for n in self.ep_length],
+            "fingerprints": [_fingerprint(_single(self.next_obs, i)) for i in range(self.num_envs)],
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Rebuild every env's state by replaying its current episode."""
+        if len(state["start"]) != self.num_envs:
+            raise VlmAgentError(
+                f"checkpoint has {len(state['start'])} envs per process, "
+                f"this run has {self.num_envs}"
+            )
+        from gymnasium.vector.utils import concatenate
+
+        venv = self.envs
+        env_obs = []
+        for i, env in enumerate(venv.envs):
+            start = state["start"][i]
+            if "seed" in start:
+                obs, _ = env.reset(seed=int(start["seed"]))
+            else:
+                bit_generator = getattr(np.random, start["rng"]["bit_generator"])()
+                bit_generator.state = start["rng"]
+                rng = np.random.Generator(bit_generator)
+                env.unwrapped.np_random = rng
+                obs, _ = env.reset()
+            for action in state["actions"][i]:
+                obs, *_ = env.step(action)
+            if _fingerprint(obs) != state["fingerprints"][i]:
+                raise VlmAgentError(
+                    f"replaying env {i} from the checkpoint did not reproduce its observation "
+                    "(is the env deterministic given its seed?)"
+                )
+            env_obs.append(obs)
+        next_done = np.asarray(state["next_done"], dtype=bool)
+        # SyncVectorEnv (gymnasium 1.4, pinned) keeps the sub-env observations and the
+        # pending-autoreset flags in these attributes; set them as its own step would.
+        venv._env_obs = env_obs
+        venv._observations = concatenate(venv.single_observation_space, env_obs, venv._observations)
+        venv._autoreset_envs = next_done.copy()
+        self.next_obs = copy.deepcopy(venv._observations)
+        self.next_done = next_done
+        self.seeds = [int(s) for s in state["seeds"]]
+        self._start = copy.deepcopy(state["start"])
+        self._next_start = copy.deepcopy(state["next_start"])
+        self._actions = [list(a) for a in state["actions"]]
+        self.ep_return = np.asarray(state["ep_return"], dtype=np.float64)
+        self.ep_length = np.asarray(state["ep_length"], dtype=np.int64)
+
+
+@dataclass
+class Rollout:
+    """``num_steps`` steps of ``num_envs`` envs. Tensors are (T, N) on the CPU."""
+
+    obs: dict[str, Any]
+    """Per key: an ndarray (T, N, ...) or a list of T sequences of N items (text)."""
+    actions: torch.Tensor
+    logprobs: torch.Tensor
+    values: torch.Tensor
+    rewards: torch.Tensor
+    terminated: torch.Tensor
+    truncated: torch.Tensor
+    valid: torch.Tensor
+    """False for gymnasium's autoreset steps (not real transitions)."""
+    next_value: torch.Tensor
+    """(N,) value of the observation after the last step."""
+    episodes: list[Episode] = field(default_factory=list)
+
+    @property
+    def num_steps(self) -> int:
+        return int(self.actions.shape[0])
+
+    @property
+    def num_envs(self) -> int:
+        return int(self.actions.shape[1])
+
+    def flat_obs(self, indices: np.ndarray) -> dict[str, Any]:
+        """The batched observation of flat sample ``indices`` (index = t * N + n)."""
+        out: dict[str, Any] = {}
+        n = self.num_envs
+        for key, value in self.obs.items():
+            if isinstance(value, np.ndarray):
+                flat = value.reshape(-1, *value.shape[2:])  # (T * N, ...)
+                out[key] = flat[indices]
+            else:
+                out[key] = [value[i // n][i % n] for i in indices.tolist()]
+        return out
+
+
+def collect_rollout(agent: Agent, runner: EnvRunner, num_steps: int) -> Rollout:
+    """Run ``num_steps`` steps of every env with ``agent.act`` (sampling)."""
+    n = runner.num_envs
+    first_done = torch.as_tensor(runner.next_done.copy())
+    obs_steps: list[Obs] = []
+    actions = torch.zeros(num_steps, n, dtype=torch.long)
+    logprobs = torch.zeros(num_steps, n)
+    values = torch.zeros(num_steps, n)
+    rewards = torch.zeros(num_steps, n)
+    terminated = torch.zeros(num_steps, n, dtype=torch.bool)
+    truncated = torch.zeros(num_steps, n, dtype=torch.bool)
+    episodes: list[Episode] = []
+    for step in range(num_steps):
+        obs = runner.next_obs
+        obs_steps.append(obs)
+        action, logprob, value = agent.act(obs)
+        actions[step] = action.cpu()
+        logprobs[step] = logprob.float().cpu()
+        values[step] = value.float().cpu()
+        reward, term, trunc, finished = runner.step(action.cpu().numpy())
+        rewards[step] = torch.as_tensor(reward, dtype=torch.float32)
+        terminated[step] = torch.as_tensor(term)
+        truncated[step] = torch.as_tensor(trunc)
+        episodes.extend(finished)
+    with torch.no_grad():
+        _, next_value = agent.policy(runner.next_obs)
+    stacked: dict[str, Any] = {}
+    for key in obs_steps[0]:
+        first = obs_steps[0][key]
+        if isinstance(first, np.ndarray):
+            stacked[key] = np.stack([o[key] for o in obs_steps])  # (T, N, ...)
+        else:
+            stacked[key] = [list(o[key]) for o in obs_steps]
+    return Rollout(
+        obs=stacked,
+        actions=actions,
+        logprobs=logprobs,
+        values=values,
+        rewards=rewards,
+        terminated=terminated,
+        truncated=truncated,
+        valid=valid_mask(terminated, truncated, first_done),
+        next_value=next_value.float().cpu(),
+        episodes=episodes,
+    )

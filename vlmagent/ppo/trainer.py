@@ -1,0 +1,718 @@
+"""The PPO training loop, for every agent behind the :class:`~vlmagent.agents.base.Agent`
+interface (it never looks at the agent's type).
+
+Read :func:`train_loop` top to bottom like CleanRL's ``ppo.py``: rollout, GAE, epochs x
+minibatches, metrics, evaluation, checkpoints. Deviations from vanilla PPO (and from
+CleanRL):
+
+1. **Truncation is bootstrapped** from the value of the final observation (SB3 style),
+   termination is not; see :mod:`vlmagent.ppo.gae`.
+2. **Autoreset steps are dropped.** Gymnasium 1.x vector envs reset on the step after a
+   done; that step (action ignored, reward 0) is not a transition and is excluded from
+   every loss, from advantage normalization and from explained variance. Minibatches
+   are drawn from the real transitions only, so their sizes can differ by a few samples.
+3. **Two learning rates**: the agent's "policy" group (LoRA adapters, CNN trunk+actor)
+   and its "value" group (value head, critic) are separate Adam parameter groups, both
+   annealed linearly when ``anneal_lr``.
+4. **Gradient accumulation** splits each minibatch into ``grad_accum`` micro-batches
+   (memory only): advantages are normalized over the whole minibatch first and each
+   micro-batch's loss is weighted by its share of the samples, so the optimizer step is
+   the one the whole minibatch would give.
+5. **Several processes** (``accelerate launch`` / ``torchrun``): each rank runs its own
+   agent copy on its own envs (seeds offset by rank); the gradients are averaged over
+   ranks weighted by each rank's number of samples (exactly the gradient of the global
+   minibatch mean), before clipping. Advantage normalization stays per rank and
+   minibatch. Trainable parameters are broadcast from rank 0 at the start. Metrics,
+   evaluations and checkpoints come from rank 0; episode statistics gather all ranks.
+6. **Metrics** are means over all minibatches of the update (CleanRL logs the last one).
+7. **Exact resume**: checkpoints carry optimizer/scheduler state, every RNG state and the
+   envs' replay state (:class:`~vlmagent.ppo.rollout.EnvRunner`), so on the CPU a
+   resumed run writes the same ``metrics.jsonl`` lines (``sps`` aside) as one that was
+   never stopped. Ctrl-C (KeyboardInterrupt) rolls the agent and optimizer back to the
+   last finished update, saves ``checkpoints/step-N/`` and returns status
+   ``"interrupted"``.
+
+The agent stays in ``train()`` mode for rollouts too (the bitsandbytes 4-bit trap in
+PLATFORM.md); rollouts run under ``torch.no_grad`` via ``agent.act``.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+import random
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from vlmagent import __version__
+from vlmagent.agents.base import Agent
+from vlmagent.checkpoint import latest_checkpoint, rebuild_agent, save_checkpoint
+from vlmagent.errors import VlmAgentError
+from vlmagent.ppo.config import PPOConfig
+from vlmagent.ppo.gae import compute_gae
+from vlmagent.ppo.loss import (
+    entropy_loss,
+    explained_variance,
+    normalize_advantages,
+    policy_loss,
+    value_loss,
+)
+from vlmagent.ppo.rollout import EnvRunner, Rollout, collect_rollout
+
+STATE_VERSION = 1
+#: metrics.jsonl keys that depend on wall-clock time (differ between identical runs).
+TIMING_KEYS = ("sps",)
+#: TensorBoard tags, CleanRL's names.
+TB_TAGS = {
+    "mean_return": "charts/episodic_return",
+    "mean_length": "charts/episodic_length",
+    "success_rate": "charts/success_rate",
+    "lr": "charts/learning_rate",
+    "value_lr": "charts/value_learning_rate",
+    "sps": "charts/SPS",
+    "policy_loss": "losses/policy_loss",
+    "value_loss": "losses/value_loss",
+    "entropy": "losses/entropy",
+    "approx_kl": "losses/approx_kl",
+    "old_approx_kl": "losses/old_approx_kl",
+    "clipfrac": "losses/clipfrac",
+    "explained_variance": "losses/explained_variance",
+    "grad_norm": "losses/grad_norm",
+}
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """How a training call ended."""
+
+    status: str
+    """``"completed"`` or ``"interrupted"``."""
+    global_step: int
+    out_dir: Path
+    checkpoint: Path
+    """``final/`` when completed, the ``checkpoints/step-N/`` written on interrupt."""
+    last_metrics: dict[str, Any] | None = None
+
+    @property
+    def interrupted(self) -> bool:
+        return self.status == "interrupted"
+
+    @property
+    def message(self) -> str:
+        if self.interrupted:
+            return (
+                f"interrupted at step {self.global_step}; "
+                f"resume with vlmagent train --resume {self.out_dir}"
+            )
+        return f"trained {self.global_step} steps; final checkpoint in {self.checkpoint}"
+
+
+def seed_everything(seed: int) -> None:
+    """Seed python, numpy and torch (CPU and CUDA) global RNGs."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def make_accelerator() -> Any:
+    """An ``accelerate.Accelerator`` for this process (``cpu=True`` without CUDA, which is
+    what makes ``accelerate launch --multi_gpu`` / ``torchrun`` use gloo on the CPU)."""
+    from accelerate import Accelerator
+
+    return Accelerator(cpu=not torch.cuda.is_available())
+
+
+# --------------------------------------------------------------------------- state
+
+
+def _numpy_rng_state() -> list[Any]:
+    name, keys, pos, has_gauss, cached = np.random.get_state()
+    return [name, torch.from_numpy(keys.astype(np.int64)), int(pos), int(has_gauss), float(cached)]
+
+
+def _set_numpy_rng_state(state: list[Any]) -> None:
+    name, keys, pos, has_gauss, cached = state
+    np.random.set_state((name, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
+
+
+def _rank_state(runner: EnvRunner, perm_rng: np.random.Generator) -> dict[str, Any]:
+    """Everything one process owns: RNGs and its envs."""
+    return {
+        "torch_rng": torch.get_rng_state(),
+        "numpy_rng": _numpy_rng_state(),
+        "python_rng": random.getstate(),
+        "perm_rng": copy.deepcopy(perm_rng.bit_generator.state),
+        "envs": runner.state_dict(),
+    }
+
+
+def _load_rank_state(
+    state: dict[str, Any], runner: EnvRunner, perm_rng: np.random.Generator
+) -> None:
+    runner.load_state_dict(state["envs"])
+    torch.set_rng_state(state["torch_rng"])
+    _set_numpy_rng_state(state["numpy_rng"])
+    random.setstate(state["python_rng"])
+    perm_rng.bit_generator.state = state["perm_rng"]
+
+
+def _clean(value: Any) -> Any:
+    """JSON-safe: NaN/inf become null, numpy/torch scalars become Python numbers."""
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_clean(v) for v in value]
+    if isinstance(value, torch.Tensor):
+        value = value.item()
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _truncate_jsonl(path: Path, max_step: int) -> None:
+    """Drop the lines written after ``max_step`` (a resumed run rewrites them)."""
+    if not path.exists():
+        return
+    kept = [
+        line
+        for line in path.read_text().splitlines()
+        if line.strip() and json.loads(line).get("global_step", 0) <= max_step
+    ]
+    _write_atomic(path, "".join(line + "\n" for line in kept))
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    """Replace a file in one step: readers (other processes, a crash) never see half."""
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _to_cpu(obj: Any) -> Any:
+    """A copy of nested containers with every tensor copied to the CPU."""
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().to("cpu", copy=True)
+    if isinstance(obj, dict):
+        return {k: _to_cpu(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_to_cpu(v) for v in obj)
+    return copy.deepcopy(obj)
+
+
+# --------------------------------------------------------------------------- update
+
+
+def _flatten(x: torch.Tensor) -> torch.Tensor:
+    return x.reshape(-1)  # (T, N) -> (T * N,)
+
+
+def _sync_gradients(params: list[torch.nn.Parameter], n_local: int, world: int) -> int:
+    """Average gradients over processes, weighted by sample counts; returns the total."""
+    if world == 1:
+        return n_local
+    import torch.distributed as dist
+
+    grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
+    flat = torch.cat([g.detach().reshape(-1).float() * n_local for g in grads])
+    flat = torch.cat([flat, torch.tensor([float(n_local)], device=flat.device)])
+    dist.all_reduce(flat)
+    total = int(flat[-1].item())
+    flat = flat[:-1] / max(total, 1)
+    offset = 0
+    for p in params:
+        size = p.numel()
+        p.grad = flat[offset : offset + size].view_as(p).to(p.dtype)
+        offset += size
+    return total
+
+
+def _all_reduce_sum(values: torch.Tensor, world: int) -> torch.Tensor:
+    if world > 1:
+        import torch.distributed as dist
+
+        values = values.clone()
+        dist.all_reduce(values)
+    return values
+
+
+def ppo_update(
+    agent: Agent,
+    optimizer: torch.optim.Optimizer | None,
+    params: list[torch.nn.Parameter],
+    rollout: Rollout,
+    advantages: torch.Tensor,
+    returns: torch.Tensor,
+    config: PPOConfig,
+    perm_rng: np.random.Generator,
+    world: int = 1,
+) -> dict[str, float]:
+    """``update_epochs`` passes of minibatch PPO over one rollout; returns mean losses."""
+    device = agent.device
+    b_valid = _flatten(rollout.valid).numpy()
+    b_inds = np.flatnonzero(b_valid)  # real transitions only (deviation 2)
+    b_actions = _flatten(rollout.actions).to(device)
+    b_logprobs = _flatten(rollout.logprobs).to(device)
+    b_values = _flatten(rollout.values).to(device)
+    b_advantages = _flatten(advantages).to(device)
+    b_returns = _flatten(returns).to(device)
+
+    keys = ("policy_loss", "value_loss", "entropy", "approx_kl", "old_approx_kl", "clipfrac")
+    sums = dict.fromkeys(keys, 0.0)
+    samples = 0
+    grad_norms: list[float] = []
+    for _epoch in range(config.update_epochs):
+        perm = perm_rng.permutation(b_inds)
+        epoch_kl = torch.zeros(2)  # (sum of approx_kl * n, n)
+        for mb_inds in np.array_split(perm, config.num_minibatches):
+            if optimizer is not None:
+                optimizer.zero_grad(set_to_none=True)
+            n = len(mb_inds)
+            if n:
+                mb_advantages = b_advantages[mb_inds]
+                if config.norm_adv:
+                    mb_advantages = normalize_advantages(mb_advantages)
+                positions = np.arange(n)
+                for micro in np.array_split(positions, min(config.grad_accum, n)):
+                    idx = mb_inds[micro]
+                    newlogprob, entropy, newvalue = agent.evaluate_actions(
+                        rollout.flat_obs(idx), b_actions[idx]
+                    )
+                    pg = policy_loss(
+                        newlogprob, b_logprobs[idx], mb_advantages[micro], config.clip_coef
+                    )
+                    v_loss = value_loss(
+                        newvalue, b_values[idx], b_returns[idx], config.clip_coef, config.clip_vloss
+                    )
+                    ent = entropy_loss(entropy)
+                    loss = pg.pg_loss - config.ent_coef * ent + config.vf_coef * v_loss
+                    if loss.requires_grad:
+                        # Weighted so the accumulated gradient is the minibatch mean's.
+                        (loss * (len(micro) / n)).backward()
+                    m = len(micro)
+                    for key, value in zip(
+                        keys,
+                        (pg.pg_loss, v_loss, ent, pg.approx_kl, pg.old_approx_kl, pg.clipfrac),
+                        strict=True,
+                    ):
+                        sums[key] += float(value.detach()) * m
+                    samples += m
+                    epoch_kl += torch.tensor([float(pg.approx_kl) * m, m])
+            if optimizer is not None:
+                # Every rank reaches this once per minibatch, even with no samples.
+                _sync_gradients(params, n, world)
+                grad_norm = torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
+                grad_norms.append(float(grad_norm))
+                optimizer.step()
+        if config.target_kl is not None:
+            kl_sum, kl_n = _all_reduce_sum(epoch_kl, world).tolist()
+            if kl_n and kl_sum / kl_n > config.target_kl:
+                break
+
+    totals = _all_reduce_sum(
+        torch.tensor([*sums.values(), float(samples)], dtype=torch.float64), world
+    )
+    n_total = float(totals[-1])
+    stats = {
+        k: (float(v) / n_total if n_total else float("nan"))
+        for k, v in zip(keys, totals[:-1], strict=True)
+    }
+    valid = rollout.valid.flatten()
+    ev = explained_variance(_flatten(rollout.values)[valid], _flatten(returns)[valid])
+    ev_sum = _all_reduce_sum(
+        torch.tensor([0.0 if math.isnan(ev) else ev, 0.0 if math.isnan(ev) else 1.0]), world
+    )
+    stats["explained_variance"] = float(ev_sum[0] / ev_sum[1]) if ev_sum[1] else float("nan")
+    stats["grad_norm"] = float(np.mean(grad_norms)) if grad_norms else float("nan")
+    return stats
+
+
+# --------------------------------------------------------------------------- loop
+
+
+def _episode_stats(episodes: list[tuple[float, int]]) -> dict[str, float]:
+    if not episodes:
+        nan = float("nan")
+        return {"mean_return": nan, "std_return": nan, "success_rate": nan, "mean_length": nan}
+    rets = np.array([r for r, _ in episodes], dtype=np.float64)
+    lens = np.array([n for _, n in episodes], dtype=np.float64)
+    return {
+        "mean_return": float(rets.mean()),
+        "std_return": float(rets.std()),
+        "success_rate": float((rets > 0).mean()),
+        "mean_length": float(lens.mean()),
+    }
+
+
+def _gather(obj: list[Any], world: int) -> list[Any]:
+    if world == 1:
+        return list(obj)
+    from accelerate.utils import gather_object
+
+    return list(gather_object(obj))
+
+
+def _group_lr(optimizer: torch.optim.Optimizer | None, name: str, default: float) -> float:
+    """The current learning rate of a named group (the configured one if it has none)."""
+    if optimizer is None:
+        return default
+    return next((g["lr"] for g in optimizer.param_groups if g["name"] == name), default)
+
+
+def _crossed(step: int, prev: int, every: int) -> bool:
+    return every > 0 and step // every > prev // every
+
+
+def train(
+    agent: Agent,
+    env_name: str,
+    config: PPOConfig,
+    out_dir: Path,
+    *,
+    env_options: dict[str, Any] | None = None,
+    on_update: Callable[[dict[str, Any]], None] | None = None,
+    tensorboard: bool = False,
+    accelerator: Any = None,
+) -> TrainResult:
+    """Train ``agent`` on ``env_name`` with PPO from scratch, writing into ``out_dir``.
+
+    Seed the global RNGs (:func:`seed_everything`) before building the agent for a
+    reproducible initialization. ``on_update(metrics)`` runs on the main process after
+    every update (the metrics.jsonl line plus ``total_steps``); raising
+    KeyboardInterrupt there (or pressing Ctrl-C anywhere) stops training cleanly.
+
+    Metrics per update: ``update``, ``global_step``, ``episodes`` (finished so far, all
+    processes), ``mean_return``/``std_return``/``success_rate``/``mean_length`` over the
+    episodes that finished during the update's rollout (``null`` when none did), the
+    losses and diagnostics averaged over its minibatches, ``lr``/``value_lr`` used, and
+    ``sps`` (steps per second since this call started; timing, see ``TIMING_KEYS``).
+    """
+    out_dir = Path(out_dir)
+    acc = accelerator if accelerator is not None else make_accelerator()
+    taken = (out_dir / "config.json").exists()
+    # Every process looks before the main one writes config.json.
+    acc.wait_for_everyone()
+    if taken:
+        raise VlmAgentError(
+            f"{out_dir} already holds a training run; resume it with --resume {out_dir} "
+            "or pick another --out"
+        )
+    return train_loop(
+        agent,
+        env_name,
+        config,
+        out_dir,
+        env_options=dict(env_options or {}),
+        on_update=on_update,
+        tensorboard=tensorboard,
+        accelerator=acc,
+    )
+
+
+def resume(
+    run_dir: Path,
+    *,
+    total_steps: int | None = None,
+    on_update: Callable[[dict[str, Any]], None] | None = None,
+    tensorboard: bool = False,
+    accelerator: Any = None,
+) -> TrainResult:
+    """Continue the run in ``run_dir`` from its latest checkpoint, exactly.
+
+    ``total_steps`` extends (or shortens) the run; it changes the learning-rate schedule
+    when ``anneal_lr`` is on.
+    """
+    run_dir = Path(run_dir)
+    ckpt = latest_checkpoint(run_dir)
+    # DIR may be the run directory or one of its checkpoints (step-N/ or final/).
+    run_root = run_dir
+    if not (run_dir / "config.json").is_file():
+        run_root = (
+            ckpt.path.parent.parent if ckpt.path.parent.name == "checkpoints" else ckpt.path.parent
+        )
+    config_path = run_root / "config.json"
+    if not config_path.is_file():
+        raise VlmAgentError(f"{run_root} has no config.json; is it a training run directory?")
+    try:
+        run_config = json.loads(config_path.read_text())
+        config = PPOConfig.from_dict(run_config["ppo"])
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise VlmAgentError(f"{config_path} is malformed: {exc}") from None
+    if total_steps is not None:
+        config = replace(config, total_steps=int(total_steps))
+    agent = rebuild_agent(ckpt)
+    return train_loop(
+        agent,
+        run_config["env"],
+        config,
+        run_root,
+        env_options=dict(run_config.get("env_options") or {}),
+        on_update=on_update,
+        tensorboard=tensorboard,
+        accelerator=accelerator,
+        resume_state=ckpt.trainer_state(),
+    )
+
+
+def train_loop(
+    agent: Agent,
+    env_name: str,
+    config: PPOConfig,
+    out_dir: Path,
+    *,
+    env_options: dict[str, Any],
+    on_update: Callable[[dict[str, Any]], None] | None = None,
+    tensorboard: bool = False,
+    accelerator: Any = None,
+    resume_state: dict[str, Any] | None = None,
+) -> TrainResult:
+    """The loop behind :func:`train` and :func:`resume`."""
+    from vlmagent.envs import make_vec_env
+
+    acc = accelerator if accelerator is not None else make_accelerator()
+    rank, world, is_main = acc.process_index, acc.num_processes, acc.is_main_process
+    steps_per_update = config.batch_size * world
+    num_updates = config.total_steps // steps_per_update
+    if num_updates < 1:
+        raise VlmAgentError(
+            f"total steps {config.total_steps} is less than one update "
+            f"({config.num_envs} envs x {config.num_steps} steps x {world} processes)"
+        )
+    out_dir = Path(out_dir)
+
+    # ---- agent and optimizer
+    if agent.device != acc.device:
+        agent.to(acc.device)
+    agent.train()
+    groups = agent.trainable_groups()
+    lrs = {"policy": config.lr, "value": config.value_lr}
+    param_groups = [
+        {"params": list(ps), "lr": lrs[name], "name": name} for name, ps in groups.items() if ps
+    ]
+    params = [p for g in param_groups for p in g["params"]]
+    optimizer = torch.optim.Adam(param_groups, eps=config.adam_eps) if params else None
+    scheduler = None
+    if optimizer is not None:
+
+        def lr_lambda(k: int) -> float:  # CleanRL's frac = 1 - (update - 1) / num_updates
+            return max(0.0, 1.0 - k / num_updates) if config.anneal_lr else 1.0
+
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda)
+    if world > 1 and params:
+        import torch.distributed as dist
+
+        for p in params:
+            dist.broadcast(p.data, src=0)
+
+    # ---- envs and RNGs
+    seeds = [config.seed + rank * config.num_envs + i for i in range(config.num_envs)]
+    envs = make_vec_env(env_name, config.num_envs, seed=seeds[0], **env_options)
+    perm_rng = np.random.default_rng(config.seed + rank)
+    global_step, update, total_episodes = 0, 0, 0
+    if resume_state is None:
+        seed_everything(config.seed + rank)
+        runner = EnvRunner(envs, seeds)
+    else:
+        if resume_state.get("version") != STATE_VERSION:
+            raise VlmAgentError(
+                f"trainer state version {resume_state.get('version')!r} is not {STATE_VERSION}"
+            )
+        global_step = int(resume_state["global_step"])
+        update = int(resume_state["update"])
+        total_episodes = int(resume_state["episodes"])
+        if optimizer is not None and resume_state.get("optimizer") is not None:
+            optimizer.load_state_dict(resume_state["optimizer"])
+            scheduler.load_state_dict(resume_state["scheduler"])
+        rank_states = resume_state["ranks"]
+        if rank < len(rank_states):
+            runner = EnvRunner(envs, seeds)
+            _load_rank_state(rank_states[rank], runner, perm_rng)
+        else:
+            # This rank was not in the checkpoint (more processes now): fresh envs.
+            seed_everything(config.seed + rank + global_step)
+            runner = EnvRunner(envs, [s + global_step for s in seeds])
+        # Continue the same schedule after the updates already done.
+        update = min(update, num_updates)
+
+    # ---- output files
+    metrics_path, eval_path = out_dir / "metrics.jsonl", out_dir / "eval.jsonl"
+    writer = None
+    if is_main:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        run_config = {
+            "env": env_name,
+            "env_options": env_options,
+            "agent": agent.describe(),
+            "ppo": config.to_dict(),
+            "seed": config.seed,
+            "world_size": world,
+            "package_version": __version__,
+            "torch_version": torch.__version__,
+        }
+        _write_atomic(out_dir / "config.json", json.dumps(_clean(run_config), indent=2) + "\n")
+        _truncate_jsonl(metrics_path, global_step)
+        _truncate_jsonl(eval_path, global_step)
+        if tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError:
+                raise VlmAgentError(
+                    "--tensorboard needs the tensorboard package (pip install tensorboard)"
+                ) from None
+
+            writer = SummaryWriter(str(out_dir / "tensorboard"), purge_step=global_step or None)
+    meta = {"env": env_name, "env_options": env_options, "world_size": world}
+
+    def trainer_state(
+        rank_states: list[dict[str, Any]],
+        counters: dict[str, int],
+        opt_state: Any,
+        sched_state: Any,
+    ) -> dict[str, Any]:
+        return {
+            "version": STATE_VERSION,
+            **counters,
+            "world_size": world,
+            "optimizer": opt_state,
+            "scheduler": sched_state,
+            "ranks": rank_states,
+        }
+
+    def snapshot() -> dict[str, Any]:
+        """The state at an update boundary, kept in (CPU) memory for Ctrl-C."""
+        return {
+            "weights": [p.detach().to("cpu", copy=True) for p in params],
+            "optimizer": _to_cpu(optimizer.state_dict()) if optimizer else None,
+            "scheduler": scheduler.state_dict() if scheduler else None,
+            "rank": _rank_state(runner, perm_rng),
+            "counters": {"global_step": global_step, "update": update, "episodes": total_episodes},
+        }
+
+    def save(path: Path, snap: dict[str, Any], rank_states: list[dict[str, Any]]) -> Path:
+        state = trainer_state(rank_states, snap["counters"], snap["optimizer"], snap["scheduler"])
+        return save_checkpoint(
+            path, agent, state, {**meta, "global_step": snap["counters"]["global_step"]}
+        )
+
+    boundary = snapshot()
+    start_time, start_step = time.time(), global_step
+    last_metrics: dict[str, Any] | None = None
+    try:
+        while update < num_updates:
+            # ---- rollout
+            rollout = collect_rollout(agent, runner, config.num_steps)
+            prev_step = global_step
+            global_step += steps_per_update
+
+            # ---- advantages
+            advantages, returns = compute_gae(
+                rollout.rewards,
+                rollout.values,
+                rollout.terminated,
+                rollout.truncated,
+                rollout.next_value,
+                valid=rollout.valid,
+                gamma=config.gamma,
+                lam=config.gae_lambda,
+            )
+
+            # ---- PPO update
+            lr_now = _group_lr(optimizer, "policy", config.lr)
+            value_lr_now = _group_lr(optimizer, "value", config.value_lr)
+            losses = ppo_update(
+                agent, optimizer, params, rollout, advantages, returns, config, perm_rng, world
+            )
+            if scheduler is not None:
+                scheduler.step()
+            update += 1
+
+            # ---- metrics
+            episodes = _gather([(e.ret, e.length) for e in rollout.episodes], world)
+            total_episodes += len(episodes)
+            elapsed = max(time.time() - start_time, 1e-9)
+            metrics = {
+                "update": update,
+                "global_step": global_step,
+                "episodes": total_episodes,
+                **_episode_stats(episodes),
+                **losses,
+                "lr": lr_now,
+                "value_lr": value_lr_now,
+                "sps": int((global_step - start_step) / elapsed),
+            }
+            metrics = _clean(metrics)
+            if is_main:
+                with metrics_path.open("a") as fh:
+                    fh.write(json.dumps(metrics) + "\n")
+                if writer is not None:
+                    for key, tag in TB_TAGS.items():
+                        if metrics.get(key) is not None:
+                            writer.add_scalar(tag, metrics[key], global_step)
+
+            # ---- periodic evaluation (main process, held-out seeds, isolated RNG)
+            if _crossed(global_step, prev_step, config.eval_every):
+                if is_main:
+                    from vlmagent.evaluate import evaluate
+
+                    stats = evaluate(
+                        agent,
+                        env_name,
+                        episodes=config.eval_episodes,
+                        seed=config.eval_seed,
+                        greedy=config.eval_greedy,
+                        env_options=env_options,
+                    )
+                    agent.train()
+                    with eval_path.open("a") as fh:
+                        fh.write(
+                            json.dumps(_clean({"global_step": global_step, **stats.to_dict()}))
+                            + "\n"
+                        )
+                    if writer is not None:
+                        writer.add_scalar("eval/mean_return", stats.mean_return, global_step)
+                        writer.add_scalar("eval/success_rate", stats.success_rate, global_step)
+                acc.wait_for_everyone()
+
+            # ---- checkpoints
+            boundary = snapshot()
+            if _crossed(global_step, prev_step, config.checkpoint_every) and update < num_updates:
+                rank_states = _gather([boundary["rank"]], world)
+                if is_main:
+                    save(out_dir / "checkpoints" / f"step-{global_step}", boundary, rank_states)
+                acc.wait_for_everyone()
+
+            last_metrics = metrics
+            if is_main and on_update is not None:
+                on_update({**metrics, "total_steps": num_updates * steps_per_update})
+
+        rank_states = _gather([boundary["rank"]], world)
+        final = out_dir / "final"
+        if is_main:
+            save(final, boundary, rank_states)
+        acc.wait_for_everyone()
+        return TrainResult("completed", global_step, out_dir, final, last_metrics)
+    except KeyboardInterrupt:
+        # Roll back to the last finished update, whatever was half done.
+        with torch.no_grad():
+            for p, w in zip(params, boundary["weights"], strict=True):
+                p.copy_(w)
+        step = boundary["counters"]["global_step"]
+        path = out_dir / "checkpoints" / f"step-{step}"
+        if is_main:
+            # No collectives here: other processes may be anywhere. Only this rank's env
+            # state is saved; resuming with more processes restarts the others' envs.
+            save(path, boundary, [boundary["rank"]])
+        return TrainResult("interrupted", step, out_dir, path, last_metrics)
+    finally:
+        if writer is not None:
+            writer.close()
+        envs.close()

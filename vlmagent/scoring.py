@@ -1,0 +1,450 @@
+"""Action log-likelihoods (Eq. 1) for a batch of states, fast and exact.
+
+    log P(a_i | P, Q) = sum_j log P(w_j^i | P, Q, w_<j^i)
+
+Only the action's OWN tokens count: those whose character span (``offset_mapping`` of
+the fast tokenizer on the full prompt) overlaps the action text, so a BPE token that
+merges the template's trailing space with the action's first word belongs to the
+action. ``action_norm="token"``/``"word"`` divide by the action's token/word count
+(as TWOSOME does); ``"sum"`` is Eq. 1. The paper's code instead averaged raw logits
+over template + action tokens; we do Eq. 1 as written.
+
+Two paths with the same result (tests assert it to 1e-5 in fp32):
+
+- ``"prefix"`` (default): the A prompts of a state share a token prefix (image +
+  state prompt + assistant header + action template). It is run ONCE per state with
+  the KV cache; the cache is expanded over actions (``batch_repeat_interleave``, no
+  copy of a graph-carrying cache) and all B*A continuations are scored in one batched
+  call with explicit ``position_ids`` and mask = prefix mask + continuation mask.
+  Prefixes are left-padded so every state's last prefix token sits in the last column.
+  Gradients flow through the shared prefix. Idefics v1's gated cross-attention has no
+  cache, so its image features are computed once and passed (repeated) to both calls.
+- ``"full"`` (reference): one forward per (state, action) prompt, as the paper's code.
+
+Logits are computed only where they are needed (the positions predicting action
+tokens), with the model's ``lm_head`` on the decoder's hidden states: a prompt of
+~250 tokens times a 32k vocabulary is otherwise most of the memory.
+
+The value head's input (``value_hidden``) is the last decoder hidden state of the
+token holding the state prompt's last character (``?`` of "What's the next best
+action?" by default): the last token of the user turn before any end-of-turn marker,
+assistant header or action template. It comes from the prefix pass (no extra forward)
+and depends on the state only, not on the action template or the action set.
+
+Prompts are tokenized by us (for offsets). Families whose processor expands an image
+placeholder into many tokens (Idefics2/3, SmolVLM, LLaVA) are run through the
+processor once per state, and our tokenization of the text after the image is
+spliced onto the processor's ids (checked to agree); Idefics v1's one ``<image>``
+token needs no expansion, so its inputs are built here entirely.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from vlmagent.errors import VlmAgentError
+from vlmagent.models.families import Family
+from vlmagent.prompts import Prompt, PromptBuilder
+
+SCORING_MODES = ("prefix", "full")
+ACTION_NORMS = ("sum", "token", "word")
+_TEXT_KEYS = ("input_ids", "attention_mask", "token_type_ids", "offset_mapping")
+
+
+@dataclass
+class EncodedStates:
+    """Token ids and image inputs of B states x A action prompts (no tensors on device)."""
+
+    #: (B, A) token-id lists, image tokens expanded as the model sees them.
+    seqs: list[list[list[int]]]
+    #: (B, A) first action-token index and one past the last.
+    act_start: list[list[int]]
+    act_end: list[list[int]]
+    #: (B,) index of the value head's token (same in every action's prompt).
+    value_pos: list[int]
+    #: (B, A) number of words of each action (for ``action_norm="word"``).
+    n_words: list[list[int]]
+    #: Batched image inputs (dim 0 = state), or None without images.
+    image_inputs: dict[str, torch.Tensor] | None
+    #: (B, A) Idefics v1 only: 1 where a token may attend to the image.
+    image_masks: list[list[list[int]]] | None = None
+
+    @property
+    def batch_size(self) -> int:
+        return len(self.seqs)
+
+    @property
+    def num_actions(self) -> int:
+        return len(self.seqs[0])
+
+
+@dataclass
+class ScoreOutput:
+    """What one scoring call returns."""
+
+    #: (B, A) log-likelihoods after ``action_norm`` (the policy's logits), float64: a
+    #: sum of many fp32 log-softmax terms is otherwise off by ~1e-5.
+    log_likelihoods: torch.Tensor
+    #: (B, H) fp32 hidden state of the value token.
+    value_hidden: torch.Tensor
+    #: (B, A) number of action tokens scored.
+    num_tokens: torch.Tensor
+
+
+def _to_pil(image: Any):
+    from PIL import Image
+
+    if isinstance(image, Image.Image):
+        return image
+    arr = image.detach().cpu().numpy() if isinstance(image, torch.Tensor) else np.asarray(image)
+    return Image.fromarray(arr.astype(np.uint8))
+
+
+def _overlapping(offsets: Sequence[Sequence[int]], start: int, end: int) -> list[int]:
+    """Indices of tokens whose (non-empty) character span overlaps [start, end)."""
+    return [i for i, (s, e) in enumerate(offsets) if e > s and s < end and e > start]
+
+
+class ActionScorer:
+    """Scores action prompts with a (possibly LoRA-wrapped) Hugging Face model."""
+
+    def __init__(
+        self,
+        model: Any,
+        processor: Any,
+        family: Family,
+        prompts: PromptBuilder,
+        *,
+        mode: str = "prefix",
+        action_norm: str = "sum",
+    ) -> None:
+        if mode not in SCORING_MODES:
+            raise VlmAgentError(f"unknown scoring {mode!r}; choose {', '.join(SCORING_MODES)}")
+        if action_norm not in ACTION_NORMS:
+            raise VlmAgentError(
+                f"unknown action norm {action_norm!r}; choose {', '.join(ACTION_NORMS)}"
+            )
+        self.model = model
+        self.processor = processor
+        self.tokenizer = getattr(processor, "tokenizer", processor)
+        self.family = family
+        self.prompts = prompts
+        self.mode = mode
+        self.action_norm = action_norm
+
+    # ----------------------------------------------------------------- model parts
+    @property
+    def hf_model(self) -> Any:
+        """The transformers model under any peft wrapper (LoRA layers are inside it)."""
+        m = self.model
+        return m.get_base_model() if hasattr(m, "get_base_model") else m
+
+    def _decoder(self) -> Any:
+        hf = self.hf_model
+        return getattr(hf, hf.base_model_prefix)
+
+    def _lm_head(self) -> Any:
+        return self.hf_model.get_output_embeddings()
+
+    @property
+    def hidden_size(self) -> int:
+        cfg = self.hf_model.config
+        text_cfg = getattr(cfg, "text_config", None) or cfg
+        return int(text_cfg.hidden_size)
+
+    @property
+    def _dtype(self) -> torch.dtype:
+        return self._lm_head().weight.dtype if self._lm_head().weight.is_floating_point() \
+            else torch.float32
+
+    @property
+    def _device(self) -> torch.device:
+        return self._lm_head().weight.device
+
+    # ----------------------------------------------------------------- encoding
+    def encode(self, images: Any, texts: Sequence[str], actions: Sequence[str]) -> EncodedStates:
+        """Tokenize the prompts of B states (and prepare their images)."""
+        texts = list(texts)
+        b_count, a_count = len(texts), len(actions)
+        if a_count == 0:
+            raise VlmAgentError("no actions to score")
+        prompts = [self.prompts.build(t, actions) for t in texts]  # (B, A)
+        flat = [p for row in prompts for p in row]
+        add_special = flat[0].add_special_tokens
+        enc = self.tokenizer(
+            [p.text for p in flat], add_special_tokens=add_special,
+            return_offsets_mapping=True,
+        )
+        ids = [list(x) for x in enc["input_ids"]]
+        offs = [list(x) for x in enc["offset_mapping"]]
+        use_image = flat[0].has_image
+        pil = [_to_pil(images[b]) for b in range(b_count)] if use_image else None
+
+        image_inputs = None
+        heads: list[list[int]] = [[] for _ in range(b_count)]  # expanded ids before the tail
+        cut = [0] * b_count  # index in OUR tokenization where the tail starts
+        if use_image and self.family.processor_expands_image:
+            image_inputs, heads, cut = self._expand_images(prompts, ids, offs, pil, add_special)
+        elif use_image:
+            image_inputs = self._idefics_pixels(pil)
+
+        seqs, starts, ends, values, words = [], [], [], [], []
+        for b in range(b_count):
+            row_seq, row_s, row_e, row_w = [], [], [], []
+            for a in range(a_count):
+                k = b * a_count + a
+                p: Prompt = prompts[b][a]
+                shift = len(heads[b]) - cut[b]
+                seq = heads[b] + ids[k][cut[b]:]
+                own = _overlapping(offs[k], p.action_start, p.action_end)
+                if not own or own[0] < cut[b]:
+                    raise VlmAgentError(f"action {actions[a]!r} has no tokens of its own")
+                row_seq.append(seq)
+                row_s.append(own[0] + shift)
+                row_e.append(own[-1] + 1 + shift)
+                row_w.append(max(1, len(actions[a].split())))
+                if a == 0:
+                    state_tokens = _overlapping(offs[k], 0, p.state_end)
+                    vpos = state_tokens[-1] if state_tokens else own[0] - 1
+                    values.append(max(vpos, cut[b]) + shift if use_image else vpos + shift)
+            seqs.append(row_seq)
+            starts.append(row_s)
+            ends.append(row_e)
+            words.append(row_w)
+
+        image_masks = None
+        if self.family.name == "idefics":
+            image_masks = [[self._idefics_image_mask(s) if use_image else [0] * len(s)
+                            for s in row] for row in seqs]
+        return EncodedStates(seqs, starts, ends, values, words, image_inputs, image_masks)
+
+    def _expand_images(self, prompts, ids, offs, pil, add_special):
+        """Processor ids of each state's first prompt; returns (inputs, heads, cut)."""
+        b_count, a_count = len(prompts), len(prompts[0])
+        first = [prompts[b][0].text for b in range(b_count)]
+        out = self.processor(text=first, images=[[im] for im in pil], return_tensors="pt",
+                             padding=True, add_special_tokens=add_special)
+        image_text = self.family.image_text
+        heads, cut = [], []
+        for b in range(b_count):
+            mask = out["attention_mask"][b].bool()
+            proc_ids = out["input_ids"][b][mask].tolist()
+            k = b * a_count
+            text = prompts[b][0].text
+            img_end = text.rfind(image_text) + len(image_text)
+            before = _overlapping(offs[k], 0, img_end)
+            c = before[-1] + 1 if before else 0
+            tail = ids[k][c:]
+            if len(tail) > len(proc_ids) or proc_ids[len(proc_ids) - len(tail):] != tail:
+                raise VlmAgentError(
+                    f"the {self.family.name} processor tokenizes the prompt differently from its "
+                    "tokenizer; cannot locate the action tokens"
+                )
+            for a in range(1, a_count):
+                if ids[k + a][:c] != ids[k][:c]:
+                    raise VlmAgentError("action prompts of one state differ before the image")
+            heads.append(proc_ids[: len(proc_ids) - len(tail)])
+            cut.append(c)
+        inputs = {k: v for k, v in out.items() if k not in _TEXT_KEYS and hasattr(v, "shape")}
+        return inputs, heads, cut
+
+    def _idefics_pixels(self, pil) -> dict[str, torch.Tensor]:
+        pv = self.processor.image_processor(pil, return_tensors="pt")
+        pv = pv["pixel_values"] if not isinstance(pv, torch.Tensor) else pv
+        if pv.ndim == 4:  # (B, 3, H, W) -> (B, images=1, 3, H, W)
+            pv = pv[:, None]
+        return {"pixel_values": pv}
+
+    def _idefics_image_mask(self, seq: list[int]) -> list[int]:
+        # As IdeficsProcessor: a token attends to the image once the <image> token has
+        # been seen, until an end-of-document token.
+        image_id = self.tokenizer.convert_tokens_to_ids("<image>")
+        eos = self.tokenizer.eos_token_id
+        seen, eod, out = False, False, []
+        for t in seq:
+            if t == image_id:
+                seen, eod = True, False
+            out.append(1 if seen and not eod else 0)
+            if t == eos:
+                eod = True
+        return out
+
+    # ----------------------------------------------------------------- forward parts
+    def _idefics_features(self, pixel_values: torch.Tensor | None, batch: int
+                          ) -> tuple[str, torch.Tensor]:
+        """Idefics v1 image features once per state: (kwarg name, (B, S, D))."""
+        dec = self._decoder()
+        cfg = self.hf_model.config
+        key = "perceiver_embeddings" if cfg.use_resampler else "image_encoder_embeddings"
+        if pixel_values is None:
+            # No image: one zero feature that no token may attend to (gate = 0).
+            return key, torch.zeros(batch, 1, cfg.vision_config.embed_dim,
+                                    dtype=self._dtype, device=self._device)
+        pv = pixel_values.flatten(0, 1).to(self._device, self._dtype)
+        feats = dec.vision_model(pixel_values=pv).last_hidden_state
+        if cfg.use_resampler:
+            feats = dec.perceiver_resampler(feats)
+        return key, feats  # (B, S, D): one image per state
+
+    def _run(self, ids: torch.Tensor, mask: torch.Tensor, pos: torch.Tensor, cache: Any,
+             extra: dict[str, Any]) -> Any:
+        return self._decoder()(
+            input_ids=ids, attention_mask=mask, position_ids=pos, cache=cache,
+            use_cache=cache is not None, **extra,
+        )
+
+    def _finish(self, lp_sum: torch.Tensor, enc: EncodedStates, value_h: torch.Tensor
+                ) -> ScoreOutput:
+        n_tok = torch.tensor([[e - s for s, e in zip(rs, re_, strict=True)]
+                              for rs, re_ in zip(enc.act_start, enc.act_end, strict=True)],
+                             device=lp_sum.device)
+        if self.action_norm == "token":
+            lp_sum = lp_sum / n_tok
+        elif self.action_norm == "word":
+            lp_sum = lp_sum / torch.tensor(enc.n_words, device=lp_sum.device)
+        return ScoreOutput(lp_sum, value_h.float(), n_tok)
+
+    def _token_logprobs(self, hidden: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+        """log P(target | hidden) for N rows: lm_head on only these rows. (N,)
+
+        The log-softmax runs in float64: in fp32 its rounding alone makes the two paths
+        differ by ~1e-5 on a 10-token action; the rows are few, so it costs little.
+        """
+        logits = self._lm_head()(hidden).double()  # (N, V)
+        return logits.log_softmax(-1).gather(-1, targets[:, None]).squeeze(-1)
+
+    # ----------------------------------------------------------------- scoring
+    def score_encoded(self, enc: EncodedStates) -> ScoreOutput:
+        """Scores of already encoded states (grad mode is the caller's)."""
+        if self.mode == "prefix":
+            return self._score_prefix(enc)
+        return self._score_full(enc)
+
+    def score(self, images: Any, texts: Sequence[str], actions: Sequence[str]) -> ScoreOutput:
+        """Encode and score: ``images`` (B, H, W, 3) uint8 (ignored without images)."""
+        return self.score_encoded(self.encode(images, texts, actions))
+
+    def _score_full(self, enc: EncodedStates) -> ScoreOutput:
+        dev = self._device
+        rows, values = [], []
+        for b in range(enc.batch_size):
+            row = []
+            for a in range(enc.num_actions):
+                seq = enc.seqs[b][a]
+                ids = torch.tensor([seq], device=dev)  # (1, T)
+                mask = torch.ones_like(ids)
+                pos = torch.arange(len(seq), device=dev)[None]
+                extra = self._extra_single(enc, b, a)
+                hidden = self._run(ids, mask, pos, None, extra).last_hidden_state[0]  # (T, H)
+                s, e = enc.act_start[b][a], enc.act_end[b][a]
+                row.append(self._token_logprobs(hidden[s - 1:e - 1], ids[0, s:e]).sum())
+                if a == 0:
+                    values.append(hidden[enc.value_pos[b]])
+            rows.append(torch.stack(row))
+        return self._finish(torch.stack(rows), enc, torch.stack(values))
+
+    def _extra_single(self, enc: EncodedStates, b: int, a: int) -> dict[str, Any]:
+        dev = self._device
+        if self.family.name == "idefics":
+            pv = None if enc.image_inputs is None else enc.image_inputs["pixel_values"][b:b + 1]
+            key, feats = self._idefics_features(pv, 1)
+            img_mask = torch.tensor(enc.image_masks[b][a], device=dev)[None, :, None]
+            return {key: feats, "image_attention_mask": img_mask}
+        if enc.image_inputs is None:
+            return {}
+        return {k: v[b:b + 1].to(dev) for k, v in enc.image_inputs.items()}
+
+    def _score_prefix(self, enc: EncodedStates) -> ScoreOutput:
+        dev = self._device
+        b_count, a_count = enc.batch_size, enc.num_actions
+        # Shared prefix per state: the actions' longest common token prefix, but never
+        # past the first action token (its logit comes from the last prefix token).
+        plen = []
+        for b in range(b_count):
+            row = enc.seqs[b]
+            n = min(min(len(s) for s in row), min(enc.act_start[b]))
+            lcp = 0
+            while lcp < n and all(s[lcp] == row[0][lcp] for s in row):
+                lcp += 1
+            if lcp <= enc.value_pos[b]:
+                raise VlmAgentError("the action prompts of a state diverge inside the state prompt")
+            plen.append(lcp)
+        pmax = max(plen)
+        pre_ids = torch.full((b_count, pmax), self._pad_id(), dtype=torch.long)
+        pre_mask = torch.zeros(b_count, pmax, dtype=torch.long)
+        for b in range(b_count):  # left padding
+            pre_ids[b, pmax - plen[b]:] = torch.tensor(enc.seqs[b][0][:plen[b]])
+            pre_mask[b, pmax - plen[b]:] = 1
+        pre_pos = (pre_mask.cumsum(-1) - 1).clamp(min=0)
+
+        conts = [enc.seqs[b][a][plen[b]:] for b in range(b_count) for a in range(a_count)]
+        cmax = max(len(c) for c in conts)
+        n_rows = b_count * a_count
+        cont_ids = torch.full((n_rows, cmax), self._pad_id(), dtype=torch.long)
+        cont_mask = torch.zeros(n_rows, cmax, dtype=torch.long)
+        target = torch.zeros(n_rows, cmax, dtype=torch.bool)  # (B*A, C): action tokens
+        for r, c in enumerate(conts):
+            b, a = divmod(r, a_count)
+            cont_ids[r, :len(c)] = torch.tensor(c)
+            cont_mask[r, :len(c)] = 1
+            target[r, enc.act_start[b][a] - plen[b]:enc.act_end[b][a] - plen[b]] = True
+        cont_pos = torch.tensor(plen).repeat_interleave(a_count)[:, None] + torch.arange(cmax)
+
+        pre_extra, cont_extra = self._prefix_extras(enc, plen, pmax, cmax)
+        from transformers import DynamicCache
+
+        cache = DynamicCache(config=self._text_config())
+        out = self._run(pre_ids.to(dev), pre_mask.to(dev), pre_pos.to(dev), cache, pre_extra)
+        h_pre = out.last_hidden_state  # (B, P, H)
+        value_idx = torch.tensor([pmax - plen[b] + enc.value_pos[b] for b in range(b_count)],
+                                 device=dev)
+        value_h = h_pre[torch.arange(b_count, device=dev), value_idx]  # (B, H)
+
+        cache.batch_repeat_interleave(a_count)
+        full_mask = torch.cat([pre_mask.repeat_interleave(a_count, 0), cont_mask], 1)
+        h_cont = self._run(cont_ids.to(dev), full_mask.to(dev), cont_pos.to(dev), cache,
+                           cont_extra).last_hidden_state  # (B*A, C, H)
+        # pred[:, k] predicts cont[:, k]: the prefix's last token, then the continuation.
+        last = h_pre[:, -1].repeat_interleave(a_count, 0)[:, None]  # (B*A, 1, H)
+        pred = torch.cat([last, h_cont[:, :-1]], 1)  # (B*A, C, H)
+        target = target.to(dev)
+        lp = self._token_logprobs(pred[target], cont_ids.to(dev)[target])  # (N,)
+        row_of = torch.arange(n_rows, device=dev)[:, None].expand(n_rows, cmax)[target]
+        sums = torch.zeros(n_rows, device=dev, dtype=lp.dtype).index_add(0, row_of, lp)
+        return self._finish(sums.view(b_count, a_count), enc, value_h)
+
+    def _prefix_extras(self, enc: EncodedStates, plen: list[int], pmax: int, cmax: int
+                       ) -> tuple[dict[str, Any], dict[str, Any]]:
+        dev = self._device
+        b_count, a_count = enc.batch_size, enc.num_actions
+        if self.family.name == "idefics":
+            pv = None if enc.image_inputs is None else enc.image_inputs["pixel_values"]
+            key, feats = self._idefics_features(pv, b_count)
+            pre_img = torch.zeros(b_count, pmax, 1, dtype=torch.long)
+            cont_img = torch.zeros(b_count * a_count, cmax, 1, dtype=torch.long)
+            for b in range(b_count):
+                pre_img[b, pmax - plen[b]:, 0] = torch.tensor(enc.image_masks[b][0][:plen[b]])
+                for a in range(a_count):
+                    m = enc.image_masks[b][a][plen[b]:]
+                    cont_img[b * a_count + a, :len(m), 0] = torch.tensor(m)
+            return (
+                {key: feats, "image_attention_mask": pre_img.to(dev)},
+                {key: feats.repeat_interleave(a_count, 0),
+                 "image_attention_mask": cont_img.to(dev)},
+            )
+        if enc.image_inputs is None:
+            return {}, {}
+        return {k: v.to(dev) for k, v in enc.image_inputs.items()}, {}
+
+    def _pad_id(self) -> int:
+        pid = self.tokenizer.pad_token_id
+        return int(pid if pid is not None else (self.tokenizer.eos_token_id or 0))
+
+    def _text_config(self) -> Any:
+        cfg = self.hf_model.config
+        return cfg.get_text_config() if hasattr(cfg, "get_text_config") else cfg
