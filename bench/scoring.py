@@ -10,7 +10,9 @@ run on the same agent, side by side:
 - forward: ``agent.action_log_likelihoods`` under ``torch.no_grad`` (a rollout);
 - backward: ``agent.policy`` + a PPO-like loss (-log pi(a0) + value^2) + ``backward``.
 
-states/s = B * reps / seconds. Peak memory is the process's peak resident set size
+states/s = B * reps / seconds; the timed batches of the two paths are interleaved,
+and torch runs on 1 thread by default, so that other processes on a shared machine
+slow both alike. Peak memory is the process's peak resident set size
 (Linux ``VmHWM``, reset through ``/proc/self/clear_refs`` before each measurement,
 after ``malloc_trim``) minus the resident size at that moment: torch's CPU tensors
 are not Python objects, so tracemalloc would not see them.
@@ -73,29 +75,39 @@ def states_for(env_name: str, n: int, seed: int) -> dict:
     return {"image": np.stack(images), "text": tuple(texts)}
 
 
-def measure(agent, obs: dict, mode: str, backward: bool, reps: int) -> dict:
-    agent.scorer.mode = mode
+def measure(agent, obs: dict, backward: bool, reps: int) -> dict:
+    """Both paths on the same batch; timed batches interleaved (prefix, full, full,
+    prefix, ...) so that load from other processes on a shared machine hits both alike."""
     target = torch.zeros(len(obs["text"]), dtype=torch.long)
 
-    def step() -> None:
+    def step(mode: str) -> None:
+        agent.scorer.mode = mode
         if backward:
             agent.zero_grad(set_to_none=True)
             logits, values = agent.policy(obs)
             loss = -torch.log_softmax(logits.float(), -1)[torch.arange(len(target)), target].sum()
             (loss + values.pow(2).sum()).backward()
+            agent.zero_grad(set_to_none=True)
         else:
             with torch.no_grad():
                 agent.action_log_likelihoods(obs)
 
-    step()  # warm-up
-    base = _reset_peak()
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        step()
-    seconds = time.perf_counter() - t0
-    peak = _rss_kib("VmHWM") - base
-    agent.zero_grad(set_to_none=True)
-    return {"states_per_s": len(target) * reps / seconds, "peak_mib": peak / 1024}
+    modes = ("prefix", "full")
+    out: dict = {}
+    for mode in modes:
+        step(mode)  # warm-up
+        base = _reset_peak()
+        step(mode)
+        out[mode] = {"peak_mib": (_rss_kib("VmHWM") - base) / 1024}
+    seconds = dict.fromkeys(modes, 0.0)
+    for r in range(reps):
+        for mode in modes if r % 2 == 0 else modes[::-1]:
+            t0 = time.perf_counter()
+            step(mode)
+            seconds[mode] += time.perf_counter() - t0
+    for mode in modes:
+        out[mode]["states_per_s"] = len(target) * reps / seconds[mode]
+    return out
 
 
 def main() -> None:
@@ -103,7 +115,8 @@ def main() -> None:
     ap.add_argument("--states", type=int, default=8, help="states per batch (B)")
     ap.add_argument("--reps", type=int, default=3, help="timed batches per measurement")
     ap.add_argument("--envs", default="frozenlake,fetch,gotoredballgrey")
-    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: leave as is)")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch threads (1: steadiest on a shared machine; 0: torch's default)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -126,11 +139,11 @@ def main() -> None:
         row: dict = {"actions": agent.num_actions, "prompt_tokens": tokens[0]}
         for backward in (False, True):
             tag = "backward" if backward else "forward"
+            both = measure(agent, obs, backward, args.reps)
             for mode in ("prefix", "full"):
-                row[f"{mode}_{tag}"] = measure(agent, obs, mode, backward, args.reps)
-                print(f"{env_name:16s} {tag:8s} {mode:6s} "
-                      f"{row[f'{mode}_{tag}']['states_per_s']:8.2f} states/s  "
-                      f"peak +{row[f'{mode}_{tag}']['peak_mib']:7.1f} MiB", flush=True)
+                row[f"{mode}_{tag}"] = both[mode]
+                print(f"{env_name:16s} {tag:8s} {mode:6s} {both[mode]['states_per_s']:8.2f} "
+                      f"states/s  peak +{both[mode]['peak_mib']:7.1f} MiB", flush=True)
         row["speedup_forward"] = (row["prefix_forward"]["states_per_s"]
                                   / row["full_forward"]["states_per_s"])
         row["speedup_backward"] = (row["prefix_backward"]["states_per_s"]

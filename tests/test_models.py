@@ -48,7 +48,7 @@ IDEFICS_9B = {
 def test_tiny_models_load_through_the_model_dir_path(tiny_model_dir, family):
     lm = load_model(str(tiny_model_dir(family)))
     assert lm.family.name == family
-    assert lm.model.config.model_type == family if family != "llama" else "llama"
+    assert lm.model.config.model_type == family
     assert lm.is_vlm == (family != "llama")
     assert lm.dtype == torch.float32 and lm.device.type == "cpu" and lm.quantize == "none"
     assert not any(p.requires_grad for p in lm.model.parameters())  # frozen base

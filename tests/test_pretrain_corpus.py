@@ -293,6 +293,9 @@ def test_bad_config_is_a_user_error() -> None:
         generate_corpus(1, seed=0, config=CorpusConfig(source_weights={"BabyAI-Nope-v0": 1.0}))
     with pytest.raises(VlmAgentError, match="write frozenlake-NxN"):
         generate_corpus(1, seed=0, config=CorpusConfig(source_weights={"frozenlake-4x5": 1.0}))
+    with pytest.raises(VlmAgentError, match="no task"):
+        generate_corpus(5, seed=0, config=CorpusConfig(
+            source_weights={"BabyAI-GoToObjS4-v0": 1}, task_weights={"trap": 1}))
     with pytest.raises(VlmAgentError, match="no oracle"):
         generate_corpus(5, seed=0, config=CorpusConfig(source_weights={"BabyAI-PutNextS4N1-v0": 1}))
 

@@ -73,7 +73,7 @@ def direct_loglik(lm, prompt_text: str, add_special: bool, action: str, image) -
         kw = dict(tok(prompt_text, return_tensors="pt", add_special_tokens=add_special))
         ids = kw["input_ids"]
     with torch.no_grad():
-        logp = lm.model(**kw).logits[0].float().log_softmax(-1)
+        logp = lm.model(**kw).logits[0].double().log_softmax(-1)  # exact softmax, fp32 model
     t = ids.shape[1]
     return float(sum(logp[i - 1, ids[0, i]] for i in range(t - n, t)))
 
@@ -199,3 +199,21 @@ def test_bad_options_are_user_errors(loaded):
         ActionScorer(lm.model, lm.processor, lm.family, pb, action_norm="mean")
     with pytest.raises(VlmAgentError, match="placeholder"):
         PromptBuilder(lm.processor, lm.family, action_template="no placeholder")
+
+
+def test_idefics_chat_template_gets_its_image_tokens_and_bos(tiny_idefics_dir):
+    # A template in the style of the instruct checkpoints: bare "<image>", no "<s>".
+    lm = load_model(str(tiny_idefics_dir))
+    lm.processor.chat_template = (
+        "{% for m in messages %}{{ m['role'] | capitalize }}:{% for p in m['content'] %}"
+        "{% if p['type'] == 'image' %}<image>{% else %}{{ p['text'] }}{% endif %}{% endfor %}"
+        "<end_of_utterance>\n{% endfor %}{% if add_generation_prompt %}Assistant:{% endif %}"
+    )
+    chat = PromptBuilder(lm.processor, lm.family).build(TEXTS[0], ACTIONS)[0].text
+    assert chat.startswith("<s>User:<fake_token_around_image><image><fake_token_around_image>I am")
+    assert chat.endswith("<end_of_utterance>\nAssistant: Based on the information provided, the "
+                         "next best action would be to move forward")
+    with torch.no_grad():
+        fast = scorer(lm).score(images(), TEXTS, ACTIONS).log_likelihoods
+        ref = scorer(lm, "full").score(images(), TEXTS, ACTIONS).log_likelihoods
+    torch.testing.assert_close(fast, ref, atol=1e-5, rtol=0)

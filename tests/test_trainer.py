@@ -35,6 +35,18 @@ METRIC_KEYS = {
 }
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    # These nets are small: on 2 shared cores, torch's second OpenMP thread mostly spins,
+    # and a busy machine made the learning test 10x slower with it (180 s against 14 s).
+    # Module-wide, so module fixtures (reference runs) use the same thread count: float
+    # reductions, and so exact-resume comparisons, depend on it.
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def tiny_config(**kw) -> PPOConfig:
     base = replace(preset("default", "cnn"), num_envs=2, num_steps=32, total_steps=4 * 64,
                    num_minibatches=2, update_epochs=2, seed=3)

@@ -117,12 +117,23 @@ class PromptBuilder:
         sep = "" if image else " "
         return f"User:{image}{sep}{state}\nAssistant:"
 
+    def _idefics_chat_fixup(self, head: str) -> str:
+        # Idefics v1 templates write a bare "<image>"; the model was trained on
+        # "<fake_token_around_image><image><fake_token_around_image>" after "<s>", which
+        # its processor (and so we) must write.
+        if self.use_image and "<fake_token_around_image>" not in head:
+            head = head.replace("<image>", self.family.image_text)
+        bos = self.tokenizer.bos_token or ""
+        return head if head.startswith(bos) else bos + head
+
     def build(self, text: str, actions: Sequence[str]) -> list[Prompt]:
         """One :class:`Prompt` per action for one state description."""
         state = self.state_prompt(text)
         if self.chat_template:
             head = self._user_turn_chat(state)
             add_special = False
+            if not self.family.processor_expands_image:
+                head = self._idefics_chat_fixup(head)
         else:
             head = self._user_turn_plain(state)
             # The Idefics v1 head carries its own <s>, as its processor does.

@@ -211,7 +211,8 @@ class ActionScorer:
                 if a == 0:
                     state_tokens = _overlapping(offs[k], 0, p.state_end)
                     vpos = state_tokens[-1] if state_tokens else own[0] - 1
-                    values.append(max(vpos, cut[b]) + shift if use_image else vpos + shift)
+                    # Tokens before the image keep their index; after it they shift.
+                    values.append(vpos if vpos < cut[b] else vpos + shift)
             seqs.append(row_seq)
             starts.append(row_s)
             ends.append(row_e)

@@ -170,12 +170,13 @@ class VLMAgent(Agent):
         return self.scorer.score(images, texts, self.action_names)
 
     def action_log_likelihoods(self, obs: Obs) -> torch.Tensor:
-        """(B, A) log-likelihood of each action prompt, after ``action_norm``."""
+        """(B, A) float64 log-likelihood of each action prompt, after ``action_norm``."""
         return self._score(obs).log_likelihoods
 
     def policy(self, obs: Obs) -> tuple[torch.Tensor, torch.Tensor]:
         out = self._score(obs)
-        return out.log_likelihoods, self.value_head(out.value_hidden)
+        # fp32 logits like every other agent (the scores themselves are float64).
+        return out.log_likelihoods.float(), self.value_head(out.value_hidden)
 
     # ------------------------------------------------------------------ training
     def trainable_groups(self) -> dict[str, list[nn.Parameter]]:

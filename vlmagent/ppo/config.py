@@ -87,6 +87,8 @@ class PPOConfig:
         for name in ("eval_every", "checkpoint_every", "eval_episodes"):
             if int(getattr(self, name)) < 0:
                 raise VlmAgentError(f"{name} must not be negative, not {getattr(self, name)}")
+        if self.eval_every > 0 and self.eval_episodes < 1:
+            raise VlmAgentError("eval_episodes must be at least 1 when evaluating (eval_every > 0)")
         if not 0 <= self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
             raise VlmAgentError("gamma and gae_lambda must be in [0, 1]")
         for name in ("clip_coef", "lr", "value_lr", "max_grad_norm"):

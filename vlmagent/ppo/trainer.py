@@ -540,7 +540,9 @@ def train_loop(
             # This rank was not in the checkpoint (more processes now): fresh envs.
             seed_everything(config.seed + rank + global_step)
             runner = EnvRunner(envs, [s + global_step for s in seeds])
-        # Continue the same schedule after the updates already done.
+        if int(resume_state.get("world_size", world)) != world:
+            # Another number of processes: count updates by steps (not exact any more).
+            update = global_step // steps_per_update
         update = min(update, num_updates)
 
     # ---- output files

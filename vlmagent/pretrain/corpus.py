@@ -568,13 +568,14 @@ def iter_corpus(
     weights = np.array([cfg.source_weights[s] for s in sources], dtype=np.float64)
     weights /= weights.sum()
     gen = _Generator(cfg, image_size)
-    made = 0
+    made, barren = 0, 0
     while made < n_samples:
         source = sources[int(rng.choice(len(sources), p=weights))]
         if source.lower().startswith("frozenlake"):
             scene = gen.frozenlake_scene(source, rng)
         else:
             scene = gen.minigrid_scene(source, rng)
+        before = made
         for sample in scene:
             # Belt and braces: the config check already refused forbidden sources.
             assert forbidden_reason(sample.source, sample.size) is None
@@ -582,6 +583,10 @@ def iter_corpus(
             made += 1
             if made == n_samples:
                 return
+        # e.g. only "trap" (a FrozenLake task) asked of MiniGrid sources: fail, don't spin.
+        barren = barren + 1 if made == before else 0
+        if barren > 1000:
+            raise VlmAgentError("no task with a positive weight applies to these sources")
 
 
 def generate_corpus(
