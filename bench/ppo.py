@@ -182,7 +182,8 @@ def vlm(steps: int, size: str) -> dict:
         model_dir = str(build_tiny_model("idefics", Path(tmp) / "m", size=size))
         for scoring in ("prefix", "full"):
             proc = subprocess.run(
-                [sys.executable, __file__, "--child", model_dir, scoring, str(steps)],
+                [sys.executable, __file__, "--child", model_dir, scoring, str(steps),
+                 "--threads", str(torch.get_num_threads())],
                 capture_output=True, text=True, check=True,
             )
             out[scoring] = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -199,12 +200,20 @@ def main() -> None:
     ap.add_argument("--vlm-steps", type=int, default=32)
     ap.add_argument("--vlm-size", default="tiny")
     ap.add_argument("--no-vlm", action="store_true")
+    ap.add_argument(
+        "--threads", type=int, default=0,
+        help="torch threads (0: torch's default); 1 is steadier on a shared machine",
+    )
     ap.add_argument("--child", nargs=3, metavar=("MODEL", "SCORING", "STEPS"))
     args = ap.parse_args()
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    if args.threads:
+        torch.set_num_threads(args.threads)
     if args.child:
         print(json.dumps(vlm_child(args.child[0], args.child[1], int(args.child[2]))))
         return
+
+    import accelerate  # noqa: F401  (one-time import cost is not PPO throughput)
 
     ours_sps, base_sps = [], []
     for r in range(args.repeat):

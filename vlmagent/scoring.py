@@ -96,6 +96,33 @@ class ScoreOutput:
     num_tokens: torch.Tensor
 
 
+def merge_encoded(parts: Sequence[EncodedStates]) -> EncodedStates:
+    """Stack separately encoded states into one batch.
+
+    Each state may have its own actions (the same number in every part): pretraining
+    scores one different answer per sample this way, in one batched call.
+    """
+    if not parts:
+        raise ValueError("nothing to merge")
+    if len({p.num_actions for p in parts}) != 1:
+        raise ValueError("every part must have the same number of actions")
+    images = None
+    if parts[0].image_inputs is not None:
+        images = {k: torch.cat([p.image_inputs[k] for p in parts]) for k in parts[0].image_inputs}
+    masks = None
+    if parts[0].image_masks is not None:
+        masks = [row for p in parts for row in p.image_masks]
+    return EncodedStates(
+        seqs=[row for p in parts for row in p.seqs],
+        act_start=[row for p in parts for row in p.act_start],
+        act_end=[row for p in parts for row in p.act_end],
+        value_pos=[v for p in parts for v in p.value_pos],
+        n_words=[row for p in parts for row in p.n_words],
+        image_inputs=images,
+        image_masks=masks,
+    )
+
+
 def _to_pil(image: Any):
     from PIL import Image
 

@@ -145,10 +145,24 @@ def description_corpus(n: int = 3000, seed: int = 0) -> list[str]:
     return out
 
 
+def image_specials(family: str) -> list[str]:
+    """The special tokens a family's processor looks up (none for text-only models)."""
+    if family == "llama":
+        return []
+    extra = list(_IMAGE_SPECIALS)
+    if family in ("idefics3", "smolvlm"):
+        extra += _IDEFICS3_SPECIALS
+    return extra
+
+
 def build_tokenizer(
-    vocab_size: int = 1024, extra_specials: list[str] | None = None, seed: int = 0
+    vocab_size: int = 1024,
+    extra_specials: list[str] | None = None,
+    seed: int = 0,
+    texts: list[str] | None = None,
 ):
-    """A byte-level BPE ``PreTrainedTokenizerFast`` trained on :func:`description_corpus`.
+    """A byte-level BPE ``PreTrainedTokenizerFast`` trained on ``texts`` (default:
+    :func:`description_corpus`).
 
     Byte-level, so any text (including characters the corpus never saw) is encodable;
     fast, so ``return_offsets_mapping`` works for scoring.
@@ -169,7 +183,7 @@ def build_tokenizer(
         initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
         show_progress=False,
     )
-    tok.train_from_iterator(description_corpus(seed=seed), trainer)
+    tok.train_from_iterator(description_corpus(seed=seed) if texts is None else texts, trainer)
     return PreTrainedTokenizerFast(
         tokenizer_object=tok,
         pad_token="<pad>",
@@ -238,10 +252,7 @@ def build_tiny_model(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
 
-    extra = [] if family == "llama" else list(_IMAGE_SPECIALS)
-    if family in ("idefics3", "smolvlm"):
-        extra += _IDEFICS3_SPECIALS
-    tok = build_tokenizer(size.vocab_size, extra, seed=seed)
+    tok = build_tokenizer(size.vocab_size, image_specials(family), seed=seed)
     vocab = len(tok)
     image_id = tok.convert_tokens_to_ids("<image>") if family != "llama" else None
     text_kw = _text_kwargs(size, vocab, tok)
@@ -262,53 +273,62 @@ def build_tiny_model(
     return out
 
 
+def build_idefics(size: TinySize, tok, image_size: int = 32, patch_size: int = 8):
+    """A random-weight Idefics v1 model of ``size`` and its processor around ``tok``.
+
+    ``alpha_initializer="ones"`` so the gated cross-attention passes the image through
+    from the start (the library default "zeros" would make it a no-op).
+    """
+    from transformers import IdeficsConfig, IdeficsForVisionText2Text, IdeficsProcessor
+    from transformers.models.idefics.image_processing_pil_idefics import (
+        IdeficsImageProcessorPil,
+    )
+
+    cfg = IdeficsConfig(
+        vocab_size=len(tok),
+        additional_vocab_size=0,
+        hidden_size=size.hidden,
+        intermediate_size=size.intermediate,
+        num_hidden_layers=size.layers,
+        num_attention_heads=size.heads,
+        alpha_initializer="ones",
+        freeze_text_layers=False,
+        freeze_vision_layers=False,
+        pad_token_id=tok.pad_token_id,
+        bos_token_id=tok.bos_token_id,
+        eos_token_id=tok.eos_token_id,
+        max_position_embeddings=2048,
+        use_resampler=True,
+        vision_config=dict(
+            embed_dim=size.hidden,
+            image_size=image_size,
+            patch_size=patch_size,
+            num_hidden_layers=size.layers,
+            num_attention_heads=size.heads,
+            intermediate_size=size.intermediate,
+        ),
+        perceiver_config=dict(
+            resampler_n_latents=4,
+            resampler_depth=1,
+            # heads * head_dim == hidden, so every Linear has in_features >= 64 and
+            # bitsandbytes 4-bit works on CPU.
+            resampler_n_heads=size.heads,
+            resampler_head_dim=size.hidden // size.heads,
+        ),
+    )
+    model = IdeficsForVisionText2Text(cfg)
+    processor = IdeficsProcessor(
+        image_processor=IdeficsImageProcessorPil(image_size=image_size),
+        tokenizer=tok,
+        image_size=image_size,
+    )
+    return model, processor
+
+
 def _build(family, size, tok, text_kw, image_id, image_size, patch_size, patches):
     """(model, processor-or-tokenizer) for one family; imports only what it needs."""
     if family == "idefics":
-        from transformers import IdeficsConfig, IdeficsForVisionText2Text, IdeficsProcessor
-        from transformers.models.idefics.image_processing_pil_idefics import (
-            IdeficsImageProcessorPil,
-        )
-
-        cfg = IdeficsConfig(
-            vocab_size=text_kw["vocab_size"],
-            additional_vocab_size=0,
-            hidden_size=size.hidden,
-            intermediate_size=size.intermediate,
-            num_hidden_layers=size.layers,
-            num_attention_heads=size.heads,
-            alpha_initializer="ones",
-            freeze_text_layers=False,
-            freeze_vision_layers=False,
-            pad_token_id=tok.pad_token_id,
-            bos_token_id=tok.bos_token_id,
-            eos_token_id=tok.eos_token_id,
-            max_position_embeddings=2048,
-            use_resampler=True,
-            vision_config=dict(
-                embed_dim=size.hidden,
-                image_size=image_size,
-                patch_size=patch_size,
-                num_hidden_layers=size.layers,
-                num_attention_heads=size.heads,
-                intermediate_size=size.intermediate,
-            ),
-            perceiver_config=dict(
-                resampler_n_latents=4,
-                resampler_depth=1,
-                # heads * head_dim == hidden, so every Linear has in_features >= 64 and
-                # bitsandbytes 4-bit works on CPU.
-                resampler_n_heads=size.heads,
-                resampler_head_dim=size.hidden // size.heads,
-            ),
-        )
-        model = IdeficsForVisionText2Text(cfg)
-        processor = IdeficsProcessor(
-            image_processor=IdeficsImageProcessorPil(image_size=image_size),
-            tokenizer=tok,
-            image_size=image_size,
-        )
-        return model, processor
+        return build_idefics(size, tok, image_size, patch_size)
 
     if family == "idefics2":
         from transformers import (

@@ -1,0 +1,212 @@
+"""Pretraining of the bundled ``vlmagent-tiny``: tokenizer and Idefics v1 model from scratch.
+
+The model learns by plain teacher-forced language modelling: for every corpus sample
+(:mod:`vlmagent.pretrain.corpus`), the mean log-likelihood of the answer's tokens given
+the image and the prompt, in exactly the prompt format the agent uses at run time
+(:class:`vlmagent.prompts.PromptBuilder`), computed by the agent's own scorer
+(:class:`vlmagent.scoring.ActionScorer`, shared-prefix path, one "action" per sample = the
+answer). So what pretraining optimises is, token for token, what zero-shot scoring reads.
+
+Departures from a textbook LM pretraining run, all deliberate:
+- Loss on the answer only (the prompt is context), as in instruction tuning.
+- Images are rendered at the env's resolution and shrunk by the model's own image
+  processor, the same pipeline as at run time.
+- The tokenizer is a byte-level BPE trained on the corpus text itself (no other text exists).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vlmagent.errors import VlmAgentError
+
+
+@dataclass
+class PretrainConfig:
+    """Everything that determines the bundled model (seeded: same config, same weights)."""
+
+    samples: int = 60_000
+    """Corpus size (samples are drawn with replacement for each batch)."""
+    steps: int = 2_000
+    """Optimizer steps."""
+    batch_size: int = 32
+    """Samples per step."""
+    lr: float = 2e-3
+    """Peak AdamW learning rate (linear warm-up, then cosine decay to 10%)."""
+    warmup: int = 100
+    """Warm-up steps."""
+    weight_decay: float = 0.01
+    """AdamW weight decay."""
+    grad_clip: float = 1.0
+    """Gradient norm clip."""
+    seed: int = 0
+    """Seeds the corpus, the tokenizer, the weights and the batch order."""
+    hidden: int = 128
+    """Width of the language model, vision tower and perceiver."""
+    layers: int = 4
+    """Depth of the language model and the vision tower."""
+    heads: int = 4
+    """Attention heads."""
+    intermediate: int = 512
+    """MLP width."""
+    vocab_size: int = 2048
+    """BPE vocabulary size (special tokens included)."""
+    image_size: int = 32
+    """Side of the model's input image (the processor shrinks env frames to this)."""
+    patch_size: int = 8
+    """Vision transformer patch size."""
+    render_size: int = 224
+    """Side at which corpus scenes are rendered (the envs' default observation size)."""
+    log_every: int = 50
+    """Steps between log lines."""
+    corpus_overrides: dict[str, Any] = field(default_factory=dict)
+    """Fields of :class:`vlmagent.pretrain.corpus.CorpusConfig` to change."""
+
+
+def _chat_texts(samples: list[Any]) -> list[str]:
+    # What the tokenizer will see: the Idefics v1 turn format around prompt and answer.
+    return [f"User: {s.prompt}<end_of_utterance>\nAssistant: {s.answer}" for s in samples]
+
+
+def build_processor_and_model(cfg: PretrainConfig, tokenizer_texts: list[str]) -> tuple[Any, Any]:
+    """A fresh Idefics v1 model and its processor, with a BPE trained on ``tokenizer_texts``."""
+    import torch
+
+    from vlmagent.models.tiny import TinySize, build_idefics, build_tokenizer, image_specials
+
+    size = TinySize(hidden=cfg.hidden, layers=cfg.layers, heads=cfg.heads,
+                    intermediate=cfg.intermediate, vocab_size=cfg.vocab_size)
+    tok = build_tokenizer(cfg.vocab_size, image_specials("idefics"), seed=cfg.seed,
+                          texts=tokenizer_texts)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(cfg.seed)
+        model, processor = build_idefics(size, tok, cfg.image_size, cfg.patch_size)
+    return processor, model
+
+
+class _Batches:
+    """The corpus as the scorer takes it: images shrunk to the model's size, and texts.
+
+    Frames are rendered at ``render_size`` and shrunk here with the resampling the Idefics
+    image processor uses (bicubic), so the processor's own resize is then the identity and
+    the pixels are exactly those a ``render_size`` env frame gives at run time.
+    """
+
+    def __init__(self, samples: list[Any], image_size: int) -> None:
+        from PIL import Image
+
+        self.prompts = [s.prompt for s in samples]
+        self.answers = [s.answer for s in samples]
+        self.images = np.stack([
+            np.asarray(Image.fromarray(s.image).resize((image_size, image_size), Image.BICUBIC))
+            for s in samples
+        ])  # (N, S, S, 3) uint8
+
+    def __len__(self) -> int:
+        return len(self.prompts)
+
+
+def lm_loss(scorer: Any, images: np.ndarray, prompts: list[str], answers: list[str]) -> Any:
+    """Mean over samples of the answer's mean token NLL (the scorer does the forward)."""
+    from vlmagent.scoring import merge_encoded
+
+    encs = [scorer.encode(images[i:i + 1], [prompts[i]], [answers[i]])
+            for i in range(len(prompts))]
+    out = scorer.score_encoded(merge_encoded(encs))  # (B, 1), token-normalised
+    return -out.log_likelihoods.float().mean()
+
+
+def pretrain(
+    cfg: PretrainConfig,
+    out_dir: Path,
+    *,
+    log: Callable[[str], None] = print,
+) -> dict[str, Any]:
+    """Generate the corpus, train tokenizer and model, save a model directory to ``out_dir``.
+
+    Returns the training summary (also written to ``out_dir/pretrain.json``).
+    """
+    import torch
+
+    from vlmagent.models.families import get_family
+    from vlmagent.pretrain.corpus import CorpusConfig, generate_corpus, task_counts
+    from vlmagent.prompts import PromptBuilder
+    from vlmagent.scoring import ActionScorer
+
+    if cfg.steps < 1 or cfg.batch_size < 1 or cfg.samples < cfg.batch_size:
+        raise VlmAgentError("pretraining needs steps >= 1 and samples >= batch size >= 1")
+    t0 = time.perf_counter()
+    corpus_cfg = CorpusConfig(**cfg.corpus_overrides)
+    samples = generate_corpus(cfg.samples, cfg.seed, image_size=cfg.render_size,
+                              config=corpus_cfg)
+    t_corpus = time.perf_counter() - t0
+    log(f"corpus: {len(samples)} samples in {t_corpus:.0f}s {dict(task_counts(samples))}")
+
+    processor, model = build_processor_and_model(cfg, _chat_texts(samples))
+    family = get_family("idefics")
+    # The answer is the "action"; the prompt is the whole user turn.
+    builder = PromptBuilder(processor, family, state_template="{}", action_template="{}")
+    scorer = ActionScorer(model, processor, family, builder, mode="prefix", action_norm="token")
+    data = _Batches(samples, cfg.image_size)
+    del samples
+
+    n_params = sum(p.numel() for p in model.parameters())
+    log(f"model: Idefics v1, {n_params:,} parameters")
+    torch.manual_seed(cfg.seed)
+    decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and "embed" not in n]
+    no_decay = [p for n, p in model.named_parameters() if not (p.ndim >= 2 and "embed" not in n)]
+    opt = torch.optim.AdamW(
+        [{"params": decay, "weight_decay": cfg.weight_decay},
+         {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr, betas=(0.9, 0.95),
+    )
+
+    def lr_at(step: int) -> float:
+        if step < cfg.warmup:
+            return cfg.lr * (step + 1) / cfg.warmup
+        frac = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
+        return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * frac)))
+
+    rng = np.random.default_rng(cfg.seed)
+    model.train()
+    history, window = [], []
+    t1 = time.perf_counter()
+    for step in range(cfg.steps):
+        idx = rng.integers(0, len(data), size=cfg.batch_size)
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step)
+        loss = lm_loss(scorer, data.images[idx], [data.prompts[i] for i in idx],
+                       [data.answers[i] for i in idx])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        opt.step()
+        window.append(float(loss))
+        if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
+            mean = float(np.mean(window))
+            history.append({"step": step + 1, "loss": mean, "lr": lr_at(step)})
+            rate = (step + 1) / (time.perf_counter() - t1)
+            log(f"step {step + 1}/{cfg.steps} loss {mean:.4f} ({rate:.2f} steps/s)")
+            window = []
+    model.eval()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    model.save_pretrained(out_dir)
+    processor.save_pretrained(out_dir)
+    summary = {
+        "config": asdict(cfg),
+        "parameters": n_params,
+        "corpus_seconds": round(t_corpus, 1),
+        "train_seconds": round(time.perf_counter() - t1, 1),
+        "history": history,
+        "final_loss": history[-1]["loss"] if history else None,
+    }
+    (out_dir / "pretrain.json").write_text(json.dumps(summary, indent=1) + "\n")
+    return summary
