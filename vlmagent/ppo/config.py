@@ -38,8 +38,8 @@ class PPOConfig:
     num_minibatches: int = 4
     """Minibatches per epoch; one optimizer step each."""
     grad_accum: int = 1
-    """Micro-batches each minibatch is split into (gradients accumulated, then one
-    optimizer step). Only saves memory: the update is the same as with 1."""
+    """Minibatches whose gradients are averaged before one optimizer step (as
+    Accelerate's gradient accumulation; the paper uses 4)."""
     ent_coef: float = 0.01
     """Weight of the entropy bonus."""
     vf_coef: float = 0.5

@@ -14,10 +14,11 @@ CleanRL):
 3. **Two learning rates**: the agent's "policy" group (LoRA adapters, CNN trunk+actor)
    and its "value" group (value head, critic) are separate Adam parameter groups, both
    annealed linearly when ``anneal_lr``.
-4. **Gradient accumulation** splits each minibatch into ``grad_accum`` micro-batches
-   (memory only): advantages are normalized over the whole minibatch first and each
-   micro-batch's loss is weighted by its share of the samples, so the optimizer step is
-   the one the whole minibatch would give.
+4. **Gradient accumulation** as Accelerate does it (the paper's code): the gradients of
+   ``grad_accum`` consecutive minibatches are averaged (each minibatch loss divided by
+   the group's size) before one optimizer step, so an epoch takes
+   ``ceil(num_minibatches / grad_accum)`` steps. Advantages are still normalized per
+   minibatch.
 5. **Several processes** (``accelerate launch`` / ``torchrun``): each rank runs its own
    agent copy on its own envs (seeds offset by rank); the gradients are averaged over
    ranks weighted by each rank's number of samples (exactly the gradient of the global
@@ -273,43 +274,43 @@ def ppo_update(
     for _epoch in range(config.update_epochs):
         perm = perm_rng.permutation(b_inds)
         epoch_kl = torch.zeros(2)  # (sum of approx_kl * n, n)
-        for mb_inds in np.array_split(perm, config.num_minibatches):
+        minibatches = np.array_split(perm, config.num_minibatches)
+        # Consecutive groups of grad_accum minibatches share one optimizer step.
+        groups = [minibatches[i : i + config.grad_accum]
+                  for i in range(0, len(minibatches), config.grad_accum)]
+        for group in groups:
             if optimizer is not None:
                 optimizer.zero_grad(set_to_none=True)
-            n = len(mb_inds)
-            if n:
+            for mb_inds in group:
+                n = len(mb_inds)
+                if n == 0:
+                    continue
                 mb_advantages = b_advantages[mb_inds]
                 if config.norm_adv:
                     mb_advantages = normalize_advantages(mb_advantages)
-                positions = np.arange(n)
-                for micro in np.array_split(positions, min(config.grad_accum, n)):
-                    idx = mb_inds[micro]
-                    newlogprob, entropy, newvalue = agent.evaluate_actions(
-                        rollout.flat_obs(idx), b_actions[idx]
-                    )
-                    pg = policy_loss(
-                        newlogprob, b_logprobs[idx], mb_advantages[micro], config.clip_coef
-                    )
-                    v_loss = value_loss(
-                        newvalue, b_values[idx], b_returns[idx], config.clip_coef, config.clip_vloss
-                    )
-                    ent = entropy_loss(entropy)
-                    loss = pg.pg_loss - config.ent_coef * ent + config.vf_coef * v_loss
-                    if loss.requires_grad:
-                        # Weighted so the accumulated gradient is the minibatch mean's.
-                        (loss * (len(micro) / n)).backward()
-                    m = len(micro)
-                    for key, value in zip(
-                        keys,
-                        (pg.pg_loss, v_loss, ent, pg.approx_kl, pg.old_approx_kl, pg.clipfrac),
-                        strict=True,
-                    ):
-                        sums[key] += float(value.detach()) * m
-                    samples += m
-                    epoch_kl += torch.tensor([float(pg.approx_kl) * m, m])
+                newlogprob, entropy, newvalue = agent.evaluate_actions(
+                    rollout.flat_obs(mb_inds), b_actions[mb_inds]
+                )
+                pg = policy_loss(newlogprob, b_logprobs[mb_inds], mb_advantages, config.clip_coef)
+                v_loss = value_loss(
+                    newvalue, b_values[mb_inds], b_returns[mb_inds], config.clip_coef,
+                    config.clip_vloss,
+                )
+                ent = entropy_loss(entropy)
+                loss = pg.pg_loss - config.ent_coef * ent + config.vf_coef * v_loss
+                if loss.requires_grad:
+                    (loss / len(group)).backward()
+                for key, value in zip(
+                    keys,
+                    (pg.pg_loss, v_loss, ent, pg.approx_kl, pg.old_approx_kl, pg.clipfrac),
+                    strict=True,
+                ):
+                    sums[key] += float(value.detach()) * n
+                samples += n
+                epoch_kl += torch.tensor([float(pg.approx_kl) * n, n])
             if optimizer is not None:
-                # Every rank reaches this once per minibatch, even with no samples.
-                _sync_gradients(params, n, world)
+                # Every rank reaches this once per group, even with no samples.
+                _sync_gradients(params, sum(len(mb) for mb in group), world)
                 grad_norm = torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
                 grad_norms.append(float(grad_norm))
                 optimizer.step()
