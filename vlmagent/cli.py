@@ -424,16 +424,10 @@ def zeroshot(
     ):
         policy = make_agent(agent, env=env, env_options=env_opts, **opts)
     stats = run_episodes(policy, env, episodes, seed, greedy, env_opts, quiet=json_)
-    model_id = getattr(policy, "describe", lambda: {})().get("model") if agent == "vlm" else None
-    row = {
-        "kind": "zeroshot",
-        "env": env,
-        "agent": agent,
-        "model": model_id,
-        "seed": seed,
-        "greedy": greedy,
-        **stats.to_dict(),
-    }
+    from vlmagent import runs
+
+    model_id = runs.agent_model(policy)
+    row = runs.result_row("zeroshot", env, agent, model_id, seed, greedy, stats)
     out = out or Path("runs") / "zeroshot" / f"{env.replace('/', '_')}-{agent}-seed{seed}"
     from vlmagent.fileio import write_json_atomic
 
@@ -460,12 +454,360 @@ def _dry_run(env: str, env_opts: dict[str, Any], opts: dict[str, Any], json_: bo
     if json_:
         typer.echo(json.dumps(report))
         return
+    _print_report(report)
+
+
+# ------------------------------------------------------------------ train
+def _opt(help_: str, *names: str) -> Any:
+    return typer.Option(*names, help=help_, rich_help_panel="PPO (default: the preset's value)")
+
+
+@app.command(
+    epilog=(
+        "Examples:\n\n"
+        "  vlmagent train --env fetch\n\n"
+        "  vlmagent train --env frozenlake --agent cnn --total-steps 100000 --seed 2\n\n"
+        "  vlmagent train --env fetch --model HuggingFaceM4/idefics-9b-instruct --preset paper\n\n"
+        "  vlmagent train --resume runs/train/fetch-vlm-seed1\n\n"
+        "  accelerate launch --multi_gpu --num_processes 2 -m vlmagent train --env fetch"
+    )
+)
+@user_errors
+def train(
+    env: EnvOpt = "fetch",
+    agent: Annotated[str, typer.Option("--agent", help="vlm (LoRA + value head) or cnn.")] = "vlm",
+    model: ModelOpt = None,
+    preset: Annotated[
+        str, typer.Option("--preset", help="PPO settings: 'default' (CPU-sized) or 'paper'.")
+    ] = "default",
+    total_steps: Annotated[int | None, _opt("Env steps to train for.", "--total-steps")] = None,
+    seed: Annotated[
+        int | None, _opt("Seed of weights, env resets and sampling.", "--seed", "-s")
+    ] = None,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Run folder (default: runs/train/ENV-AGENT-seedS).")
+    ] = None,
+    resume: Annotated[
+        Path | None, typer.Option("--resume", help="Continue this run folder exactly.")
+    ] = None,
+    dry_run: DryRunOpt = False,
+    json_: JsonOpt = False,
+    tensorboard: Annotated[
+        bool, typer.Option("--tensorboard", help="Also write TensorBoard events.")
+    ] = False,
+    num_envs: Annotated[int | None, _opt("Parallel envs per process.", "--num-envs")] = None,
+    num_steps: Annotated[int | None, _opt("Steps per env per rollout.", "--num-steps")] = None,
+    gamma: Annotated[float | None, _opt("Discount factor.", "--gamma")] = None,
+    gae_lambda: Annotated[float | None, _opt("GAE lambda.", "--gae-lambda")] = None,
+    clip_coef: Annotated[
+        float | None, _opt("Surrogate and value clipping range.", "--clip-coef")
+    ] = None,
+    clip_vloss: Annotated[
+        bool | None, _opt("Clip the value loss.", "--clip-vloss/--no-clip-vloss")
+    ] = None,
+    update_epochs: Annotated[
+        int | None, _opt("Passes over each rollout.", "--update-epochs")
+    ] = None,
+    num_minibatches: Annotated[
+        int | None, _opt("Minibatches per epoch.", "--num-minibatches")
+    ] = None,
+    grad_accum: Annotated[
+        int | None, _opt("Minibatches averaged into one optimizer step.", "--grad-accum")
+    ] = None,
+    ent_coef: Annotated[float | None, _opt("Entropy bonus weight.", "--ent-coef")] = None,
+    vf_coef: Annotated[float | None, _opt("Value loss weight.", "--vf-coef")] = None,
+    max_grad_norm: Annotated[float | None, _opt("Gradient norm clip.", "--max-grad-norm")] = None,
+    target_kl: Annotated[
+        float | None, _opt("Stop an update's epochs above this KL.", "--target-kl")
+    ] = None,
+    lr: Annotated[
+        float | None, _opt("Learning rate of LoRA (VLM) / trunk+actor (CNN).", "--lr")
+    ] = None,
+    value_lr: Annotated[
+        float | None, _opt("Learning rate of the value head / critic.", "--value-lr")
+    ] = None,
+    anneal_lr: Annotated[
+        bool | None, _opt("Decay learning rates to 0.", "--anneal-lr/--no-anneal-lr")
+    ] = None,
+    norm_adv: Annotated[
+        bool | None, _opt("Normalize advantages per minibatch.", "--norm-adv/--no-norm-adv")
+    ] = None,
+    eval_every: Annotated[
+        int | None, _opt("Evaluate on held-out seeds every N steps (0: never).", "--eval-every")
+    ] = None,
+    eval_episodes: Annotated[
+        int | None, _opt("Episodes per periodic evaluation.", "--eval-episodes")
+    ] = None,
+    checkpoint_every: Annotated[
+        int | None,
+        _opt("Save checkpoints/step-N/ every N steps (0: final only).", "--checkpoint-every"),
+    ] = None,
+    cnn_image_size: Annotated[
+        int, typer.Option("--cnn-image-size", help="CNN: input image side.")
+    ] = 64,
+    scoring: ScoringOpt = "prefix",
+    action_norm: ActionNormOpt = "sum",
+    dtype: DtypeOpt = "auto",
+    device: DeviceOpt = "auto",
+    quantize: QuantizeOpt = "auto",
+    lora_r: LoraROpt = 64,
+    lora_alpha: LoraAlphaOpt = 16.0,
+    lora_dropout: LoraDropoutOpt = 0.0,
+    lora_targets: LoraTargetsOpt = "q_proj,k_proj,v_proj",
+    no_image: NoImageOpt = False,
+    no_text: NoTextOpt = False,
+    state_template: StateTemplateOpt = None,
+    action_template: ActionTemplateOpt = None,
+    trust_remote_code: TrustRemoteCodeOpt = False,
+    image_size: ImageSizeOpt = 224,
+    fov: FovOpt = 1,
+    actions: ActionsOpt = "macro",
+) -> None:
+    """Train a VLM (LoRA adapters + value head) or a CNN agent with PPO."""
+    from vlmagent import runs
+
+    if resume is not None:
+        result = (
+            runs.continue_training(
+                resume, total_steps=total_steps, on_update=None, tensorboard=tensorboard
+            )
+            if json_
+            else _with_progress(
+                lambda cb: runs.continue_training(
+                    resume, total_steps=total_steps, on_update=cb, tensorboard=tensorboard
+                )
+            )
+        )
+        _finish_training(result, json_)
+        return
+    if agent not in ("vlm", "cnn"):
+        raise VlmAgentError(f"--agent must be 'vlm' or 'cnn', not {agent!r}")
+    from vlmagent.envs import resolve
+
+    _, env = resolve(env)
+    env_opts = env_options(image_size, fov, actions)
+    overrides = dict(
+        total_steps=total_steps,
+        seed=seed,
+        num_envs=num_envs,
+        num_steps=num_steps,
+        gamma=gamma,
+        gae_lambda=gae_lambda,
+        clip_coef=clip_coef,
+        clip_vloss=clip_vloss,
+        update_epochs=update_epochs,
+        num_minibatches=num_minibatches,
+        grad_accum=grad_accum,
+        ent_coef=ent_coef,
+        vf_coef=vf_coef,
+        max_grad_norm=max_grad_norm,
+        target_kl=target_kl,
+        lr=lr,
+        value_lr=value_lr,
+        anneal_lr=anneal_lr,
+        norm_adv=norm_adv,
+        eval_every=eval_every,
+        eval_episodes=eval_episodes,
+        checkpoint_every=checkpoint_every,
+    )
+    config = runs.ppo_config(agent, preset, overrides)
+    if agent == "vlm":
+        opts = vlm_options(
+            model,
+            scoring,
+            action_norm,
+            dtype,
+            device,
+            quantize,
+            lora_r,
+            lora_alpha,
+            lora_dropout,
+            lora_targets,
+            no_image,
+            no_text,
+            state_template,
+            action_template,
+            trust_remote_code,
+        )
+    else:
+        opts = {"image_size": cnn_image_size}
+    if dry_run:
+        if agent == "vlm":
+            _dry_run(env, env_opts, opts, json_)
+        else:
+            policy = runs.build_agent(agent, env, env_opts, opts, config.seed)
+            n = sum(p.numel() for p in policy.parameters())
+            report = {
+                "family": "cnn",
+                "total_params": n,
+                "trainable_params": n,
+                "lora_params": 0,
+                "value_head_params": policy.critic.weight.numel() + 1,
+                "weight_bytes": 4 * n,
+            }
+            typer.echo(json.dumps(report)) if json_ else _print_report(report)
+        return
+    out = out or runs.fresh_run_dir(
+        Path("runs") / "train", f"{env.replace('/', '_')}-{agent}-seed{config.seed}"
+    )
+
+    def start(cb: Any) -> Any:
+        return runs.start_training(
+            agent,
+            env,
+            config,
+            out,
+            env_options=env_opts,
+            agent_options=opts,
+            on_update=cb,
+            tensorboard=tensorboard,
+        )
+
+    result = start(None) if json_ else _with_progress(start)
+    _finish_training(result, json_)
+
+
+def _with_progress(run: Callable[[Any], Any]) -> Any:
+    """Run ``run(on_update)`` under a rich progress bar fed by the trainer's updates.
+
+    The bar appears with the first update, so errors while loading print alone.
+    """
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    progress = Progress(
+        TextColumn("[bold]training"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn(
+            "{task.fields[sps]} steps/s  return {task.fields[ret]}  success {task.fields[succ]}"
+        ),
+        TimeElapsedColumn(),
+        console=_console(),
+    )
+    task: list[Any] = []
+
+    def fmt(v: Any, spec: str) -> str:
+        return "-" if v is None else format(v, spec)
+
+    def on_update(m: dict[str, Any]) -> None:
+        if not task:
+            progress.start()
+            task.append(progress.add_task("train", total=m["total_steps"]))
+        progress.update(
+            task[0],
+            completed=m["global_step"],
+            total=m["total_steps"],
+            sps=fmt(m.get("sps"), ".0f"),
+            ret=fmt(m.get("mean_return"), ".3f"),
+            succ=fmt(m.get("success_rate"), ".0%"),
+        )
+
+    try:
+        return run(on_update)
+    finally:
+        progress.stop()
+
+
+def _finish_training(result: Any, json_: bool) -> None:
+    if json_:
+        typer.echo(
+            json.dumps(
+                {
+                    "status": result.status,
+                    "global_step": result.global_step,
+                    "out_dir": str(result.out_dir),
+                    "checkpoint": str(result.checkpoint),
+                    "last_metrics": result.last_metrics,
+                }
+            )
+        )
+    else:
+        typer.echo(result.message)
+        if not result.interrupted:
+            typer.echo(f"evaluate it with: vlmagent eval --checkpoint {result.checkpoint}")
+    if result.interrupted:
+        raise typer.Exit(130)
+
+
+def _print_report(report: dict[str, Any]) -> None:
     from rich.table import Table
 
     table = Table(title="dry run", show_header=False, title_justify="left")
     for k, v in report.items():
         table.add_row(k, f"{v:,}" if isinstance(v, int) else str(v))
     _console().print(table)
+
+
+# ------------------------------------------------------------------ eval
+@app.command(
+    name="eval",
+    epilog=(
+        "Examples:\n\n"
+        "  vlmagent eval --checkpoint runs/train/fetch-vlm-seed1/final\n\n"
+        "  vlmagent eval --checkpoint runs/train/fetch-vlm-seed1 --episodes 100 --json\n\n"
+        "  vlmagent eval --checkpoint runs/train/fetch-vlm-seed1/final --gif episode.gif"
+    ),
+)
+@user_errors
+def eval_(
+    checkpoint: Annotated[
+        Path,
+        typer.Option(
+            "--checkpoint", "-c", help="A checkpoint folder, or a run folder (its latest)."
+        ),
+    ],
+    episodes: EpisodesOpt = 20,
+    seed: SeedOpt = 0,
+    greedy: GreedyOpt = False,
+    gif: Annotated[
+        Path | None,
+        typer.Option(
+            "--gif", help="Write an animated GIF of one episode with the action probabilities."
+        ),
+    ] = None,
+    json_: JsonOpt = False,
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", help="Result folder (default: runs/eval/ENV-AGENT-seedS)."),
+    ] = None,
+) -> None:
+    """Evaluate a trained checkpoint on the fixed evaluation seeds."""
+    from vlmagent import runs
+
+    if episodes < 1:
+        raise VlmAgentError(f"--episodes must be >= 1, not {episodes}")
+    console = _console()
+    with console.status("loading checkpoint...", spinner="dots") if not json_ else _nullcontext():
+        policy, info = runs.load_for_eval(checkpoint)
+    env, env_opts = info["env"], dict(info.get("env_options") or {})
+    stats = run_episodes(policy, env, episodes, seed, greedy, env_opts, quiet=json_)
+    row = runs.result_row(
+        "eval",
+        env,
+        policy.kind,
+        runs.agent_model(policy),
+        seed,
+        greedy,
+        stats,
+        checkpoint=str(Path(checkpoint).resolve()),
+        global_step=info.get("global_step"),
+    )
+    if gif is not None:
+        from vlmagent.gif import record_gif
+
+        record_gif(policy, env, gif, seed=seed, greedy=greedy, env_options=env_opts)
+        row["gif"] = str(gif)
+    out = out or Path("runs") / "eval" / f"{env.replace('/', '_')}-{policy.kind}-seed{seed}"
+    from vlmagent.fileio import write_json_atomic
+
+    write_json_atomic(out / "result.json", row)
+    if json_:
+        typer.echo(json.dumps(row))
+        return
+    print_stats(console, row, f"{env}: {policy.kind} checkpoint at step {info.get('global_step')}")
+    console.print(f"results: {out / 'result.json'}", highlight=False)
+    if gif is not None:
+        console.print(f"gif: {gif}", highlight=False)
 
 
 def main() -> None:

@@ -166,6 +166,19 @@ def load_config(model: str | os.PathLike | None, *, trust_remote_code: bool = Fa
     return config, source, local_only
 
 
+def quiet_libraries() -> None:
+    """Silence what the libraries print on every load: transformers' progress bars and
+    info lines, and bitsandbytes' harmless note that an optional CPU kernel is missing
+    (PLATFORM.md). Warnings that matter (errors) still show."""
+    import logging
+
+    import transformers
+
+    transformers.utils.logging.set_verbosity_error()
+    transformers.utils.logging.disable_progress_bar()
+    logging.getLogger("bitsandbytes").setLevel(logging.ERROR)
+
+
 def load_model(
     model: str | os.PathLike | None,
     *,
@@ -175,6 +188,7 @@ def load_model(
     trust_remote_code: bool = False,
 ) -> LoadedModel:
     """Load a frozen base model and its processor (VLM) or tokenizer (text LM)."""
+    quiet_libraries()
     from transformers import (
         AutoModelForCausalLM,
         AutoModelForImageTextToText,

@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -71,7 +71,7 @@ class PretrainConfig:
     """Fields of :class:`vlmagent.pretrain.corpus.CorpusConfig` to change."""
 
 
-def _chat_texts(samples: list[Any]) -> list[str]:
+def _chat_texts(samples: Iterable[Any]) -> list[str]:
     # What the tokenizer will see: the Idefics v1 turn format around prompt and answer.
     return [f"User: {s.prompt}<end_of_utterance>\nAssistant: {s.answer}" for s in samples]
 
@@ -100,15 +100,18 @@ class _Batches:
     the pixels are exactly those a ``render_size`` env frame gives at run time.
     """
 
-    def __init__(self, samples: list[Any], image_size: int) -> None:
+    def __init__(self, samples: Iterable[Any], image_size: int) -> None:
         from PIL import Image
 
-        self.prompts = [s.prompt for s in samples]
-        self.answers = [s.answer for s in samples]
-        self.images = np.stack([
-            np.asarray(Image.fromarray(s.image).resize((image_size, image_size), Image.BICUBIC))
-            for s in samples
-        ])  # (N, S, S, 3) uint8
+        self.prompts: list[str] = []
+        self.answers: list[str] = []
+        images = []
+        for s in samples:  # streamed: only the shrunk images are kept
+            self.prompts.append(s.prompt)
+            self.answers.append(s.answer)
+            images.append(np.asarray(
+                Image.fromarray(s.image).resize((image_size, image_size), Image.BICUBIC)))
+        self.images = np.stack(images)  # (N, S, S, 3) uint8
 
     def __len__(self) -> int:
         return len(self.prompts)
@@ -137,26 +140,30 @@ def pretrain(
     import torch
 
     from vlmagent.models.families import get_family
-    from vlmagent.pretrain.corpus import CorpusConfig, generate_corpus, task_counts
+    from vlmagent.pretrain.corpus import CorpusConfig, iter_corpus
     from vlmagent.prompts import PromptBuilder
     from vlmagent.scoring import ActionScorer
 
+    from vlmagent.models.loading import quiet_libraries
+
+    quiet_libraries()
     if cfg.steps < 1 or cfg.batch_size < 1 or cfg.samples < cfg.batch_size:
         raise VlmAgentError("pretraining needs steps >= 1 and samples >= batch size >= 1")
     t0 = time.perf_counter()
     corpus_cfg = CorpusConfig(**cfg.corpus_overrides)
-    samples = generate_corpus(cfg.samples, cfg.seed, image_size=cfg.render_size,
-                              config=corpus_cfg)
+    # Two passes over the same seeded stream: texts for the tokenizer, then the model inputs
+    # (cheaper in memory than holding every full-size frame).
+    texts = _chat_texts(iter_corpus(cfg.samples, cfg.seed, cfg.render_size, corpus_cfg))
+    processor, model = build_processor_and_model(cfg, texts)
+    data = _Batches(iter_corpus(cfg.samples, cfg.seed, cfg.render_size, corpus_cfg),
+                    cfg.image_size)
     t_corpus = time.perf_counter() - t0
-    log(f"corpus: {len(samples)} samples in {t_corpus:.0f}s {dict(task_counts(samples))}")
-
-    processor, model = build_processor_and_model(cfg, _chat_texts(samples))
+    log(f"corpus: {len(data)} samples, tokenizer: {len(processor.tokenizer)} tokens "
+        f"({t_corpus:.0f}s)")
     family = get_family("idefics")
     # The answer is the "action"; the prompt is the whole user turn.
     builder = PromptBuilder(processor, family, state_template="{}", action_template="{}")
     scorer = ActionScorer(model, processor, family, builder, mode="prefix", action_norm="token")
-    data = _Batches(samples, cfg.image_size)
-    del samples
 
     n_params = sum(p.numel() for p in model.parameters())
     log(f"model: Idefics v1, {n_params:,} parameters")
@@ -188,7 +195,7 @@ def pretrain(
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
         opt.step()
-        window.append(float(loss))
+        window.append(float(loss.detach()))
         if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
             mean = float(np.mean(window))
             history.append({"step": step + 1, "loss": mean, "lr": lr_at(step)})

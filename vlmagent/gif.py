@@ -1,0 +1,96 @@
+"""An animated GIF of one episode: each frame beside the policy's action probabilities."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vlmagent.errors import VlmAgentError
+from vlmagent.evaluate import eval_seeds
+
+PANEL_WIDTH = 260
+BAR_COLOR = (70, 130, 220)
+CHOSEN_COLOR = (230, 120, 40)
+
+
+def draw_frame(
+    image: np.ndarray, names: list[str], probs: np.ndarray, chosen: int | None, caption: str
+) -> Any:
+    """The env frame with a panel of horizontal probability bars (the chosen one orange)."""
+    from PIL import Image, ImageDraw
+
+    h, w = image.shape[:2]
+    height = max(h, 40 + 26 * len(names))
+    canvas = Image.new("RGB", (w + PANEL_WIDTH, height), (255, 255, 255))
+    canvas.paste(Image.fromarray(image), (0, 0))
+    draw = ImageDraw.Draw(canvas)
+    draw.text((w + 8, 6), caption, fill=(0, 0, 0))
+    for i, (name, p) in enumerate(zip(names, probs, strict=True)):
+        y = 28 + 26 * i
+        draw.text((w + 8, y), f"{name} {p:.2f}", fill=(0, 0, 0))
+        bar = int((PANEL_WIDTH - 16) * float(p))
+        color = CHOSEN_COLOR if i == chosen else BAR_COLOR
+        draw.rectangle([w + 8, y + 13, w + 8 + max(bar, 1), y + 20], fill=color)
+    return canvas
+
+
+def record_gif(
+    agent: Any,
+    env_name: str,
+    path: Path,
+    *,
+    seed: int = 0,
+    greedy: bool = False,
+    env_options: dict[str, Any] | None = None,
+    max_steps: int = 500,
+    frame_ms: int = 400,
+) -> int:
+    """Play the first evaluation episode of ``seed`` and write it to ``path``; returns steps.
+
+    Actions are sampled like :func:`vlmagent.evaluate.evaluate` does (same seed, same
+    Generator), so the GIF shows episode 0 of ``vlmagent eval --seed S``.
+    """
+    import torch
+
+    from vlmagent.envs import make_env
+
+    path = Path(path)
+    if path.suffix.lower() != ".gif":
+        raise VlmAgentError(f"--gif needs a .gif file name, not {path.name!r}")
+    env = make_env(env_name, **(env_options or {}))
+    names = list(env.get_wrapper_attr("action_names"))
+    env_seed = eval_seeds(seed, 1)[0]
+    obs, _ = env.reset(seed=env_seed)
+    rng = torch.Generator().manual_seed(env_seed)
+    frames, total, steps = [], 0.0, 0
+    done = False
+    while not done and steps < max_steps:
+        batch = {"image": obs["image"][None], "text": [obs["text"]]}
+        probs = agent.action_probs(batch)[0].cpu()
+        a = int(probs.argmax()) if greedy else int(torch.multinomial(probs, 1, generator=rng))
+        frames.append(
+            draw_frame(obs["image"], names, probs.numpy(), a, f"step {steps}  return {total:.2f}")
+        )
+        obs, reward, terminated, truncated, _ = env.step(a)
+        total += float(reward)
+        steps += 1
+        done = terminated or truncated
+    frames.append(
+        draw_frame(
+            obs["image"],
+            names,
+            np.zeros(len(names)),
+            None,
+            f"end: step {steps}  return {total:.2f}",
+        )
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    frames[0].save(
+        tmp, format="GIF", save_all=True, append_images=frames[1:], duration=frame_ms, loop=0
+    )
+    tmp.replace(path)
+    env.close()
+    return steps
