@@ -810,6 +810,143 @@ def eval_(
         console.print(f"gif: {gif}", highlight=False)
 
 
+# ------------------------------------------------------------------ compare
+@app.command(
+    epilog=(
+        "Examples:\n\n"
+        "  vlmagent compare runs/train runs/zeroshot --out fig2.png\n\n"
+        "  vlmagent compare --env fetch --env frozenlake --env gotoredballgrey "
+        "--agents vlm,zeroshot,cnn,random --seeds 3 --total-steps 20000\n\n"
+        "  vlmagent compare runs/compare --json"
+    )
+)
+@user_errors
+def compare(
+    run_dirs: Annotated[
+        list[Path] | None,
+        typer.Argument(
+            help="Run folders (train runs, zeroshot/eval results), searched at any depth."
+        ),
+    ] = None,
+    env: Annotated[
+        list[str] | None,
+        typer.Option("--env", "-e", help="Run the grid on this env (repeat for several)."),
+    ] = None,
+    agents: Annotated[
+        str, typer.Option("--agents", help="Grid agents, comma-separated: vlm,zeroshot,cnn,random.")
+    ] = "vlm,zeroshot,cnn,random",
+    seeds: Annotated[int, typer.Option("--seeds", help="Grid seeds per (env, agent).")] = 3,
+    total_steps: Annotated[
+        int, typer.Option("--total-steps", help="Grid: env steps per PPO run.")
+    ] = 4096,
+    model: ModelOpt = None,
+    episodes: Annotated[
+        int, typer.Option("--episodes", help="Grid: episodes per zero-shot/random seed.")
+    ] = 20,
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out",
+            help="With run folders: the PNG to write (default runs/compare.png). "
+            "With --env: the grid folder (default runs/compare), figure in it.",
+        ),
+    ] = None,
+    smooth: Annotated[
+        int, typer.Option("--smooth", help="Trailing moving average over this many updates.")
+    ] = 5,
+    source: Annotated[
+        str, typer.Option("--source", help="Curves from 'metrics' (training) or 'eval' episodes.")
+    ] = "metrics",
+    json_: JsonOpt = False,
+    image_size: ImageSizeOpt = 224,
+) -> None:
+    """The paper's Figure 2: return vs env steps per env and agent, mean +- std over seeds."""
+    from vlmagent import compare as cmp
+
+    if env:
+        grid_dir = out or Path("runs") / "compare"
+        png = grid_dir / "compare.png"
+        _run_grid(
+            grid_dir,
+            env,
+            [a.strip() for a in agents.split(",") if a.strip()],
+            seeds,
+            total_steps,
+            model,
+            episodes,
+            {"image_size": image_size},
+            quiet=json_,
+        )
+        paths = [grid_dir] + list(run_dirs or [])
+    else:
+        if not run_dirs:
+            raise VlmAgentError("give run folders to compare, or --env to run the grid")
+        png = out or Path("runs") / "compare.png"
+        paths = list(run_dirs)
+    result = cmp.compare(paths, png, smooth=smooth, source=source)
+    if json_:
+        typer.echo(json.dumps(result))
+        return
+    console = _console()
+    for table in cmp.render_tables(result["table"]):
+        console.print(table)
+    console.print(f"figure: {result['png']}", highlight=False)
+
+
+def _run_grid(
+    grid_dir: Path,
+    envs: list[str],
+    agents: list[str],
+    seeds: int,
+    total_steps: int,
+    model: str | None,
+    episodes: int,
+    env_opts: dict[str, Any],
+    quiet: bool,
+) -> None:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from vlmagent import grid
+
+    cells = grid.plan(grid_dir, envs, agents, seeds)
+    todo = [c for c in cells if c.state() != "done"]
+    with Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=_console(),
+        disable=quiet,
+    ) as progress:
+        overall = progress.add_task(
+            f"grid ({len(cells) - len(todo)} of {len(cells)} done)",
+            total=len(cells),
+            completed=len(cells) - len(todo),
+        )
+        for cell in todo:
+            label = f"{cell.env} {cell.agent} seed {cell.seed}"
+            unit = total_steps if cell.trains else episodes
+            task = progress.add_task(label, total=unit)
+
+            def on_update(m: dict[str, Any], task: Any = task) -> None:
+                progress.update(task, completed=m["global_step"], total=m["total_steps"])
+
+            def on_episode(done: int, ret: float, length: int, task: Any = task) -> None:
+                progress.update(task, completed=done)
+
+            grid.run_cell(
+                cell,
+                total_steps=total_steps,
+                episodes=episodes,
+                model=model,
+                env_options=env_opts,
+                on_update=on_update,
+                on_episode=on_episode,
+            )
+            progress.remove_task(task)
+            progress.advance(overall)
+
+
 def main() -> None:
     """Console-script entry point."""
     app(prog_name="vlmagent")

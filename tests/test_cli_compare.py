@@ -1,0 +1,71 @@
+"""`vlmagent compare`: the grid end to end on tiny settings, reuse/resume, and bad inputs."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+from PIL import Image
+from typer.testing import CliRunner
+
+from vlmagent.cli import app
+
+runner = CliRunner()
+
+
+def invoke(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def metric_lines(run) -> list[dict]:
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    return [{k: v for k, v in r.items() if k != "sps"} for r in rows]
+
+
+def test_grid_end_to_end_reuse_and_restart(tmp_path, tiny_idefics_dir) -> None:
+    grid = tmp_path / "grid"
+    common = ["--env", "frozenlake", "--seeds", "2", "--image-size", "48", "--out", grid,
+              "--model", tiny_idefics_dir, "--episodes", "3", "--json"]
+    # The CNN preset's update is 1024 steps; the CPU VLM preset's is 64.
+    res = invoke("compare", *common, "--agents", "cnn,zeroshot,random", "--total-steps", "1024")
+    assert res.exit_code == 0, res.output
+    res = invoke("compare", *common, "--agents", "vlm", "--total-steps", "64")
+    assert res.exit_code == 0, res.output
+    result = json.loads(res.output.strip().splitlines()[-1])
+    labels = set(result["envs"]["frozenlake"])
+    assert labels == {"VLM-PPO", "VLM zero-shot", "CNN-PPO", "Random"}
+    with Image.open(grid / "compare.png") as im:
+        assert im.size[0] > 100
+    for row in result["table"]:
+        assert row["seeds"] == 2
+
+    # Everything is there: a rerun trains nothing and gives the same table.
+    vlm1 = grid / "frozenlake" / "vlm-seed1"
+    before = (vlm1 / "metrics.jsonl").stat().st_mtime_ns
+    again = invoke("compare", *common, "--agents", "vlm,cnn,zeroshot,random", "--total-steps", "64")
+    assert again.exit_code == 0, again.output
+    assert (vlm1 / "metrics.jsonl").stat().st_mtime_ns == before
+    assert json.loads(again.output.strip().splitlines()[-1])["table"] == result["table"]
+
+    # A run that died before its final checkpoint is redone, and comes out the same.
+    reference = metric_lines(vlm1)
+    shutil.rmtree(vlm1 / "final")
+    res = invoke("compare", *common, "--agents", "vlm", "--total-steps", "64")
+    assert res.exit_code == 0, res.output
+    assert metric_lines(vlm1) == reference
+    assert (vlm1 / "final" / "vlmagent.json").is_file()
+
+
+def test_compare_existing_run_dirs_and_bad_inputs(tmp_path) -> None:
+    res = invoke("compare")
+    assert res.exit_code == 2 and "give run folders" in res.output
+    res = invoke("compare", tmp_path)
+    assert res.exit_code == 2 and "no runs" in res.output.lower()
+    run = tmp_path / "r"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"env": "fetch", "agent": {"kind": "cnn"},
+                                                  "seed": 1}))
+    res = invoke("compare", run)
+    assert res.exit_code == 2 and "metrics.jsonl" in res.output
+    res = invoke("compare", "--env", "fetch", "--agents", "bogus", "--out", tmp_path / "g")
+    assert res.exit_code == 2 and "unknown agents" in res.output

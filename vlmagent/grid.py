@@ -1,0 +1,126 @@
+"""`vlmagent compare --env ...`: run the paper's grid (envs x agents x seeds), then compare.
+
+Layout under the output folder: ``ENV/AGENT-seedS/`` per cell, where AGENT is ``vlm``
+and ``cnn`` (PPO train runs: config.json, metrics.jsonl, checkpoints) or ``zeroshot`` and
+``random`` (result.json). What is already there is reused: a train run with a ``final/``
+checkpoint is skipped, one without is resumed exactly from its latest checkpoint (or
+restarted if it never wrote one), a result.json is skipped. So an interrupted grid
+continues where it stopped.
+
+Each cell is made with the same library calls as ``vlmagent train`` / ``vlmagent
+zeroshot`` (:mod:`vlmagent.runs`): the grid adds no training logic of its own.
+"""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from vlmagent.errors import VlmAgentError
+
+GRID_AGENTS = ("vlm", "zeroshot", "cnn", "random")
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One run of the grid."""
+
+    env: str
+    agent: str
+    seed: int
+    path: Path
+
+    @property
+    def trains(self) -> bool:
+        return self.agent in ("vlm", "cnn")
+
+    def state(self) -> str:
+        """``done``, ``resume`` (a train run with checkpoints but no final), or ``new``."""
+        if self.trains:
+            if (self.path / "final" / "vlmagent.json").is_file():
+                return "done"
+            if (self.path / "checkpoints").is_dir() and any((self.path / "checkpoints").iterdir()):
+                return "resume"
+            return "new"
+        return "done" if (self.path / "result.json").is_file() else "new"
+
+
+def plan(out: Path, envs: Sequence[str], agents: Sequence[str], seeds: int) -> list[Cell]:
+    """The grid's cells, envs outermost; seeds are 1..N (PPO's default seed is 1)."""
+    from vlmagent.envs import resolve
+
+    bad = [a for a in agents if a not in GRID_AGENTS]
+    if bad:
+        raise VlmAgentError(
+            f"unknown agents {', '.join(bad)}; choose from {', '.join(GRID_AGENTS)}"
+        )
+    if not agents:
+        raise VlmAgentError("--agents is empty")
+    if seeds < 1:
+        raise VlmAgentError(f"--seeds must be at least 1, not {seeds}")
+    names = [resolve(e)[1] for e in envs]
+    return [
+        Cell(env, agent, s, out / env.replace("/", "_") / f"{agent}-seed{s}")
+        for env in names
+        for agent in agents
+        for s in range(1, seeds + 1)
+    ]
+
+
+def run_cell(
+    cell: Cell,
+    *,
+    total_steps: int,
+    episodes: int,
+    model: str | None,
+    preset: str = "default",
+    env_options: dict[str, Any] | None = None,
+    on_update: Callable[[dict[str, Any]], None] | None = None,
+    on_episode: Callable[[int, float, int], None] | None = None,
+) -> Any:
+    """Make one cell (whatever :meth:`Cell.state` says is missing)."""
+    from vlmagent import runs
+    from vlmagent.evaluate import evaluate
+    from vlmagent.fileio import write_json_atomic
+
+    env_opts = dict(env_options or {})
+    state = cell.state()
+    if state == "done":
+        return None
+    vlm_opts = {"model": model} if model else {}
+    if cell.trains:
+        if state == "resume":
+            return runs.continue_training(cell.path, total_steps=total_steps, on_update=on_update)
+        if cell.path.exists():  # a run that died before its first checkpoint: start over
+            shutil.rmtree(cell.path)
+        config = runs.ppo_config(
+            cell.agent, preset, {"total_steps": total_steps, "seed": cell.seed}
+        )
+        options = vlm_opts if cell.agent == "vlm" else {}
+        return runs.start_training(
+            cell.agent,
+            cell.env,
+            config,
+            cell.path,
+            env_options=env_opts,
+            agent_options=options,
+            on_update=on_update,
+        )
+    kind = "vlm" if cell.agent == "zeroshot" else "random"
+    agent = runs.build_agent(kind, cell.env, env_opts, vlm_opts if kind == "vlm" else {}, cell.seed)
+    stats = evaluate(
+        agent,
+        cell.env,
+        episodes=episodes,
+        seed=cell.seed,
+        env_options=env_opts,
+        on_episode=on_episode,
+    )
+    row = runs.result_row(
+        "zeroshot", cell.env, kind, runs.agent_model(agent), cell.seed, False, stats
+    )
+    write_json_atomic(cell.path / "result.json", row)
+    return row
