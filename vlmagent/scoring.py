@@ -82,6 +82,17 @@ class EncodedStates:
     def num_actions(self) -> int:
         return len(self.seqs[0])
 
+    def select(self, b: int) -> EncodedStates:
+        """State ``b`` alone (its image inputs keep a batch dimension of 1)."""
+        images = None
+        if self.image_inputs is not None:
+            images = {k: v[b : b + 1] for k, v in self.image_inputs.items()}
+        return EncodedStates(
+            [self.seqs[b]], [self.act_start[b]], [self.act_end[b]], [self.value_pos[b]],
+            [self.n_words[b]], images,
+            None if self.image_masks is None else [self.image_masks[b]],
+        )
+
 
 @dataclass
 class ScoreOutput:

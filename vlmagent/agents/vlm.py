@@ -16,11 +16,14 @@ logits, and the value head's estimate. Departures from a textbook actor-critic:
 
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -28,11 +31,13 @@ from vlmagent.agents.base import Agent, Obs
 from vlmagent.errors import VlmAgentError
 from vlmagent.models.loading import LoadedModel, load_model
 from vlmagent.prompts import DEFAULT_ACTION_TEMPLATE, DEFAULT_STATE_TEMPLATE, PromptBuilder
-from vlmagent.scoring import ActionScorer
+from vlmagent.scoring import ActionScorer, EncodedStates, merge_encoded
 
 #: The paper's model.
 DEFAULT_MODEL = "HuggingFaceM4/idefics-9b-instruct"
 VALUE_HEAD_FILE = "value_head.safetensors"
+#: States whose encodings the agent keeps (two PPO rollouts of the paper's 4 x 128).
+ENCODE_CACHE_SIZE = 1024
 
 
 @dataclass
@@ -130,6 +135,8 @@ class VLMAgent(Agent):
             self.value_head = ValueHead(self.scorer.hidden_size)
         self.value_head.to(loaded.device)
         self.peft_model.eval()
+        self._encodings: OrderedDict[bytes, EncodedStates] = OrderedDict()
+        self.encode_cache_size = ENCODE_CACHE_SIZE
 
     @classmethod
     def from_config(cls, cfg: VLMConfig, action_names: Sequence[str], *, seed: int = 0
@@ -162,12 +169,38 @@ class VLMAgent(Agent):
         """The full text of each action's prompt for one description."""
         return [p.text for p in self.prompts.build(text, self.action_names)]
 
+    def _encode(self, images: Any, texts: list[str]) -> EncodedStates:
+        """Tokenized prompts and image inputs of a batch, from a cache of recent states.
+
+        PPO scores every state twice (rollout, then update) and envs revisit states; the
+        encoding (tokenizer + image processor) is a pure function of (image, text), so it
+        is kept for the last ``ENCODE_CACHE_SIZE`` states instead of being redone.
+        """
+        keys = []
+        for b, text in enumerate(texts):
+            h = hashlib.blake2b(text.encode(), digest_size=16)
+            if images is not None:
+                h.update(np.ascontiguousarray(images[b]).tobytes())
+            keys.append(h.digest())
+        missing = [b for b, k in enumerate(keys) if k not in self._encodings]
+        if missing:
+            sub = None if images is None else np.stack([np.asarray(images[b]) for b in missing])
+            enc = self.scorer.encode(sub, [texts[b] for b in missing], self.action_names)
+            for j, b in enumerate(missing):
+                self._encodings[keys[b]] = enc.select(j)
+        batch = merge_encoded([self._encodings[k] for k in keys])
+        for k in keys:
+            self._encodings.move_to_end(k)
+        while len(self._encodings) > self.encode_cache_size:
+            self._encodings.popitem(last=False)
+        return batch
+
     def _score(self, obs: Obs):
         texts = list(obs["text"])
         images = obs.get("image") if self.prompts.use_image else None
         if self.prompts.use_image and images is None:
             raise VlmAgentError("this agent uses images but the observation has none")
-        return self.scorer.score(images, texts, self.action_names)
+        return self.scorer.score_encoded(self._encode(images, texts))
 
     def action_log_likelihoods(self, obs: Obs) -> torch.Tensor:
         """(B, A) float64 log-likelihood of each action prompt, after ``action_norm``."""
