@@ -180,3 +180,22 @@ def test_4bit_on_cpu_keeps_lora_gradients_after_a_no_grad_rollout(tiny_idefics_d
     logprob.sum().backward()
     grads = [p.grad for p in ag.trainable_groups()["policy"]]
     assert all(g is not None and g.abs().sum() > 0 for g in grads)
+
+
+def test_encoding_cache_changes_nothing_and_stays_bounded(tiny_idefics_dir):
+    ag = agent(tiny_idefics_dir, lora_r=4)
+    o = obs()
+    direct = ag.scorer.score(o["image"], list(o["text"]), ACTIONS).log_likelihoods
+    cached_first = ag.action_log_likelihoods(o)
+    # Reordered, repeated and new states: cache hits and misses mixed in one batch.
+    mixed = {"image": np.concatenate([o["image"][::-1], obs(seed=7)["image"][:1]]),
+             "text": (*o["text"][::-1], o["text"][0])}
+    cached_mixed = ag.action_log_likelihoods(mixed)
+    direct_mixed = ag.scorer.score(mixed["image"], list(mixed["text"]), ACTIONS).log_likelihoods
+    assert torch.equal(cached_first, direct)
+    assert torch.equal(cached_mixed, direct_mixed)
+    # The same text with another image is another state (index 2 holds text 0, image 0).
+    assert not torch.equal(cached_mixed[2], cached_mixed[3])
+    ag.encode_cache_size = 2
+    ag.action_log_likelihoods(o)
+    assert len(ag._encodings) == 2
