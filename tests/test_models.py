@@ -88,8 +88,15 @@ def test_missing_directories_are_user_errors(tmp_path):
         load_model(str(tmp_path / "nope"))
     with pytest.raises(VlmAgentError, match="no config.json"):
         load_model(str(tmp_path))
-    with pytest.raises(VlmAgentError, match="no model"):
-        load_model(None)
+
+
+def test_a_missing_bundled_model_is_a_user_error(tmp_path, monkeypatch):
+    import vlmagent.models.loading as loading
+
+    monkeypatch.setattr(loading, "bundled_model_dir", lambda name="tiny": tmp_path / "gone")
+    for value in (None, "", "tiny"):
+        with pytest.raises(VlmAgentError, match="bundled model vlmagent-tiny is missing"):
+            load_model(value)
 
 
 def test_offline_hub_id_fails_fast_with_one_line():

@@ -33,8 +33,10 @@ from vlmagent.models.loading import LoadedModel, load_model
 from vlmagent.prompts import DEFAULT_ACTION_TEMPLATE, DEFAULT_STATE_TEMPLATE, PromptBuilder
 from vlmagent.scoring import ActionScorer, EncodedStates, merge_encoded
 
-#: The paper's model.
-DEFAULT_MODEL = "HuggingFaceM4/idefics-9b-instruct"
+#: The paper's model (``--model HuggingFaceM4/idefics-9b-instruct``).
+PAPER_MODEL = "HuggingFaceM4/idefics-9b-instruct"
+#: The default: the bundled, pretrained ``vlmagent-tiny`` (runs on a laptop CPU).
+DEFAULT_MODEL = "tiny"
 VALUE_HEAD_FILE = "value_head.safetensors"
 #: States whose encodings the agent keeps (two PPO rollouts of the paper's 4 x 128).
 ENCODE_CACHE_SIZE = 1024
@@ -45,7 +47,7 @@ class VLMConfig:
     """Everything needed to build (and rebuild) a VLM agent."""
 
     model: str = DEFAULT_MODEL
-    """Hugging Face hub id or local model directory."""
+    """Hugging Face hub id, local model directory, or ``tiny`` (the bundled model)."""
     scoring: str = "prefix"
     """``prefix`` (shared-prefix KV cache, default) or ``full`` (one forward per prompt)."""
     action_norm: str = "sum"

@@ -59,14 +59,31 @@ class LoadedModel:
         return getattr(self.processor, "tokenizer", self.processor)
 
 
+#: Models shipped inside the package, by ``--model`` name (also the default model).
+BUNDLED_MODELS = {"tiny": "vlmagent-tiny"}
+DEFAULT_BUNDLED = "tiny"
+
+
+def bundled_model_dir(name: str = DEFAULT_BUNDLED) -> Path:
+    """Where a bundled model lives inside the installed package."""
+    return Path(__file__).resolve().parent.parent / "assets" / BUNDLED_MODELS[name]
+
+
 def resolve_model_path(model: str | os.PathLike | None) -> str:
     """The directory or hub id behind a ``--model`` value.
 
-    The one place where special names will map to bundled models; for now a name is
-    a local directory when one exists, else a hub id.
+    ``None``, ``""`` and ``"tiny"`` are the bundled ``vlmagent-tiny``; otherwise a name is a
+    local directory when one exists, else a hub id.
     """
-    if model is None or str(model).strip() == "":
-        raise VlmAgentError("no model given: pass --model with a hub id or a local directory")
+    if model is None or str(model).strip() in ("", *BUNDLED_MODELS):
+        name = DEFAULT_BUNDLED if model is None or not str(model).strip() else str(model).strip()
+        path = bundled_model_dir(name)
+        if not (path / "config.json").is_file():
+            raise VlmAgentError(
+                f"the bundled model {BUNDLED_MODELS[name]} is missing from this installation "
+                f"({path}); reinstall vlmagent or pass --model"
+            )
+        return str(path)
     text = os.path.expanduser(str(model))
     if Path(text).is_dir():
         if not (Path(text) / "config.json").is_file():
