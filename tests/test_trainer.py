@@ -243,10 +243,10 @@ def test_grad_accum_sets_the_number_of_optimizer_steps():
     for accum, expected in ((1, 5), (2, 3), (5, 1)):
         copy_ = copy.deepcopy(agent)
         params = [p for ps in copy_.trainable_groups().values() for p in ps]
-        count = []
+        count: list[int] = []
 
         class Counting(torch.optim.SGD):
-            def step(self, closure=None):
+            def step(self, closure=None, count=count):
                 count.append(1)
                 return super().step(closure)
 

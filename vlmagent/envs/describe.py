@@ -54,7 +54,7 @@ def describe_frozenlake(
     Manhattan distance is at most ``fov``. Ties in distance keep reading order (row-major),
     which for the four neighbours is north, west, east, south.
     """
-    grid = _as_char_grid(desc)
+    grid = frozenlake_rows(desc)
     nrow, ncol = len(grid), len(grid[0])
     things: list[tuple[int, int, int, str]] = []  # (distance, row, col, thing)
     for r in range(row - fov, row + fov + 1):
@@ -75,7 +75,8 @@ def describe_frozenlake(
     return "\n".join(lines)
 
 
-def _as_char_grid(desc: Any) -> list[str]:
+def frozenlake_rows(desc: Any) -> list[str]:
+    """A FrozenLake map (gymnasium's bytes array, or a list of str/bytes rows) as str rows."""
     rows = np.asarray(desc).tolist()
     out = []
     for r in rows:

@@ -16,7 +16,8 @@ from gymnasium.envs.toy_text.frozen_lake import FrozenLakeEnv, generate_random_m
 
 # FrozenLake's native action order: 0 LEFT, 1 DOWN, 2 RIGHT, 3 UP.
 FROZENLAKE_ACTIONS = ("move west", "move south", "move east", "move north")
-_MOVES = ((0, -1), (1, 0), (0, 1), (-1, 0))
+#: (drow, dcol) of each action, in the order above.
+FROZENLAKE_MOVES = ((0, -1), (1, 0), (0, 1), (-1, 0))
 
 
 class RandomMapFrozenLake(FrozenLakeEnv):
@@ -39,7 +40,7 @@ class RandomMapFrozenLake(FrozenLakeEnv):
             r, c = divmod(s, n)
             here = self.desc[r, c]
             self.P[s] = {}
-            for a, (dr, dc) in enumerate(_MOVES):
+            for a, (dr, dc) in enumerate(FROZENLAKE_MOVES):
                 if here in b"GH":
                     self.P[s][a] = [(1.0, s, 0, True)]
                     continue

@@ -34,25 +34,13 @@ from typing import Any
 
 import numpy as np
 
-from vlmagent.envs.frozenlake import FROZENLAKE_ACTIONS
+from vlmagent.envs.describe import frozenlake_rows
+from vlmagent.envs.frozenlake import FROZENLAKE_ACTIONS, FROZENLAKE_MOVES
 from vlmagent.envs.wrappers import MACRO_ACTIONS
 
 # ---------------------------------------------------------------------------- FrozenLake
 
-#: (drow, dcol) of FrozenLake's actions 0..3: west, south, east, north.
-FROZENLAKE_MOVES: tuple[tuple[int, int], ...] = ((0, -1), (1, 0), (0, 1), (-1, 0))
 assert len(FROZENLAKE_MOVES) == len(FROZENLAKE_ACTIONS)
-
-
-def frozenlake_rows(desc: Any) -> list[str]:
-    """A FrozenLake map (gymnasium's bytes array, or a list of str/bytes rows) as str rows."""
-    rows = np.asarray(desc).tolist()
-    out = []
-    for r in rows:
-        if isinstance(r, (bytes, str)):
-            r = [r]
-        out.append("".join(x.decode() if isinstance(x, bytes) else str(x) for x in r))
-    return out
 
 
 def frozenlake_distances(desc: Any) -> np.ndarray:

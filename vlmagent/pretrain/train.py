@@ -140,11 +140,10 @@ def pretrain(
     import torch
 
     from vlmagent.models.families import get_family
+    from vlmagent.models.loading import quiet_libraries
     from vlmagent.pretrain.corpus import CorpusConfig, iter_corpus
     from vlmagent.prompts import PromptBuilder
     from vlmagent.scoring import ActionScorer
-
-    from vlmagent.models.loading import quiet_libraries
 
     quiet_libraries()
     if cfg.steps < 1 or cfg.batch_size < 1 or cfg.samples < cfg.batch_size:
