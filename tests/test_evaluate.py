@@ -127,3 +127,37 @@ def test_zeroshot_bad_inputs(args, msg) -> None:
     res = CliRunner().invoke(app, ["zeroshot", *args])
     assert res.exit_code == 2
     assert msg in res.output and "Traceback" not in res.output
+
+
+def test_zeroshot_vlm_through_the_cli(tmp_path, tiny_idefics_dir) -> None:
+    out = tmp_path / "zs"
+    res = CliRunner().invoke(
+        app, ["zeroshot", "--env", "frozenlake", "--model", str(tiny_idefics_dir), "--episodes",
+              "2", "--json", "--image-size", "32", "--out", str(out), "--greedy"]
+    )
+    assert res.exit_code == 0, res.output
+    row = json.loads(res.output.strip().splitlines()[-1])
+    assert row["agent"] == "vlm" and row["kind"] == "zeroshot" and row["greedy"] is True
+    assert row["model"] == str(tiny_idefics_dir.resolve())
+    # Greedy zero-shot equals the untrained agent evaluated directly.
+    agent = make_agent("vlm", env="frozenlake", env_options={"image_size": 32},
+                       model=str(tiny_idefics_dir))
+    stats = evaluate(agent, "frozenlake", episodes=2, seed=0, greedy=True,
+                     env_options={"image_size": 32})
+    assert row["returns"] == stats.returns and row["lengths"] == stats.lengths
+
+
+def test_zeroshot_dry_run_through_the_cli(tmp_path, tiny_idefics_dir) -> None:
+    only = tmp_path / "cfg"
+    only.mkdir()
+    (only / "config.json").write_text((tiny_idefics_dir / "config.json").read_text())
+    res = CliRunner().invoke(app, ["zeroshot", "--env", "fetch", "--model", str(only),
+                                   "--dry-run", "--json", "--lora-r", "8"])
+    assert res.exit_code == 0, res.output
+    report = json.loads(res.output)
+    assert report["family"] == "idefics"
+    assert report["trainable_params"] == report["lora_params"] + report["value_head_params"]
+    assert report["total_params"] > report["trainable_params"] > 0
+    text = CliRunner().invoke(app, ["zeroshot", "--env", "fetch", "--model", str(only),
+                                    "--dry-run"])
+    assert text.exit_code == 0 and "lora_params" in text.output
