@@ -709,6 +709,10 @@ def _with_progress(run: Callable[[Any], Any]) -> Any:
 
 
 def _finish_training(result: Any, json_: bool) -> None:
+    import os
+
+    if int(os.environ.get("RANK", "0")) != 0:  # accelerate/torchrun: the main process reports
+        raise typer.Exit(130 if result.interrupted else 0)
     if json_:
         typer.echo(
             json.dumps(
