@@ -198,3 +198,34 @@ def test_train_bad_inputs(args, needle, tmp_path) -> None:
 def test_train_refuses_to_overwrite_a_run(vlm_run) -> None:
     out, _ = vlm_run
     _one_error_line(invoke("train", "--env", "fetch", "--agent", "cnn", "--out", out), "--resume")
+
+
+def test_train_with_the_progress_display(tmp_path) -> None:
+    res = invoke("train", "--env", "frozenlake", "--agent", "cnn", "--cnn-image-size", "40",
+                 *SMALL, "--total-steps", "64", "--out", tmp_path / "run")
+    assert res.exit_code == 0, res.output
+    assert "trained 64 steps" in res.output
+    assert "vlmagent eval --checkpoint" in res.output
+
+
+def test_accelerate_launch_two_processes_through_the_cli(tmp_path) -> None:
+    import shutil
+
+    launcher = shutil.which("accelerate", path=os.path.dirname(sys.executable))
+    assert launcher, "accelerate's launcher is installed with the package"
+    out = tmp_path / "run"
+    res = subprocess.run(
+        [launcher, "launch", "--multi_gpu", "--num_processes", "2", "--num_machines", "1",
+         "--mixed_precision", "no", "--dynamo_backend", "no", "-m", "vlmagent", "train",
+         "--env", "frozenlake", "--agent", "cnn", "--cnn-image-size", "40", *SMALL,
+         "--total-steps", "128", "--out", str(out), "--json"],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    summaries = [json.loads(x) for x in res.stdout.splitlines() if x.startswith("{")]
+    assert len(summaries) == 1 and summaries[0]["status"] == "completed"
+    # 2 processes x 2 envs x 16 steps = 64 steps per update: 2 updates, logged once each.
+    steps = [json.loads(x)["global_step"] for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [64, 128]
+    config = json.loads((out / "config.json").read_text())
+    assert config["world_size"] == 2

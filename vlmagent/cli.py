@@ -692,7 +692,8 @@ def _with_progress(run: Callable[[Any], Any]) -> Any:
     def on_update(m: dict[str, Any]) -> None:
         if not task:
             progress.start()
-            task.append(progress.add_task("train", total=m["total_steps"]))
+            task.append(progress.add_task("train", total=m["total_steps"], sps="-", ret="-",
+                                          succ="-"))
         progress.update(
             task[0],
             completed=m["global_step"],
