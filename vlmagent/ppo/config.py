@@ -137,17 +137,18 @@ _PAPER = PPOConfig(
 PRESETS: dict[str, dict[str, PPOConfig]] = {
     "vlm": {
         "paper": _PAPER,
-        # CPU-sized: short rollouts so an update comes every few minutes on two cores;
-        # larger learning rates than the paper's because the run is 100x shorter.
+        # CPU-sized for the bundled model: 4 envs scored in one batch, an update every 128
+        # steps (a few seconds on two cores); larger learning rates than the paper's
+        # because the run is 100x shorter and the value head starts from scratch.
         "default": dataclasses.replace(
             _PAPER,
             total_steps=4096,
-            num_envs=2,
+            num_envs=4,
             num_steps=32,
-            num_minibatches=8,
-            grad_accum=2,
-            lr=1e-4,
-            value_lr=1e-4,
+            num_minibatches=4,
+            grad_accum=1,
+            lr=2e-4,
+            value_lr=5e-4,
         ),
     },
     "cnn": {

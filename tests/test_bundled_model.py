@@ -1,0 +1,62 @@
+"""The bundled vlmagent-tiny: loads offline as the default model, round-trips, and its
+zero-shot policy beats the random agent on FrozenLake (fixed evaluation seeds)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vlmagent.agents import make_agent
+from vlmagent.evaluate import evaluate
+from vlmagent.models.loading import bundled_model_dir, load_model
+
+#: Where zero-shot beats random by a margin that a CI-sized evaluation shows: on
+#: FrozenLake 0.65 vs 0.00 over 40 episodes. On fetch (0.282 vs 0.244) and
+#: gotoredballgrey (0.475 vs 0.454) the margin is within noise and 40 episodes take
+#: minutes, so they are measured in the model card, not asserted here.
+BENCHMARKS = ["frozenlake"]
+EPISODES = 20
+
+
+def test_bundled_model_is_small_and_complete() -> None:
+    path = bundled_model_dir()
+    for name in ("config.json", "model.safetensors", "tokenizer.json", "processor_config.json",
+                 "README.md"):
+        assert (path / name).is_file(), name
+    size = sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+    assert size <= 25 * 2**20
+
+
+def test_default_model_is_the_bundled_one_and_loads_offline() -> None:
+    for value in (None, "tiny"):
+        loaded = load_model(value)
+        assert loaded.family.name == "idefics"
+        assert type(loaded.model).__name__ == "IdeficsForVisionText2Text"
+        assert loaded.source == str(bundled_model_dir())
+
+
+def test_processor_and_tokenizer_round_trip(tmp_path) -> None:
+    from transformers import AutoProcessor
+
+    loaded = load_model("tiny")
+    loaded.processor.save_pretrained(tmp_path)
+    again = AutoProcessor.from_pretrained(tmp_path)
+    text = "User: I am the agent in this minigrid world. I see:\n- a red ball 2 steps ahead of me"
+    assert again.tokenizer(text)["input_ids"] == loaded.processor.tokenizer(text)["input_ids"]
+    assert again.tokenizer.decode(again.tokenizer(text)["input_ids"],
+                                  skip_special_tokens=True).endswith(text[-30:])
+    from PIL import Image
+
+    img = Image.fromarray(np.random.default_rng(0).integers(0, 255, (224, 224, 3), np.uint8))
+    def pixels(processor):
+        out = processor.image_processor([img], return_tensors="pt")
+        return np.asarray(out if not hasattr(out, "keys") else out["pixel_values"])
+
+    assert np.array_equal(pixels(loaded.processor), pixels(again))
+
+
+@pytest.mark.parametrize("env", BENCHMARKS)
+def test_zero_shot_beats_random(env: str) -> None:
+    zero = evaluate(make_agent("vlm", env=env), env, episodes=EPISODES, seed=0)
+    rand = evaluate(make_agent("random", env=env), env, episodes=EPISODES, seed=0)
+    assert zero.mean_return > rand.mean_return, (zero.mean_return, rand.mean_return)
