@@ -42,7 +42,6 @@ from __future__ import annotations
 import copy
 import json
 import math
-import os
 import random
 import time
 from collections.abc import Callable
@@ -57,6 +56,7 @@ from vlmagent import __version__
 from vlmagent.agents.base import Agent
 from vlmagent.checkpoint import latest_checkpoint, rebuild_agent, save_checkpoint
 from vlmagent.errors import VlmAgentError
+from vlmagent.fileio import write_text_atomic
 from vlmagent.ppo.config import PPOConfig
 from vlmagent.ppo.gae import compute_gae
 from vlmagent.ppo.loss import (
@@ -189,14 +189,7 @@ def _truncate_jsonl(path: Path, max_step: int) -> None:
         for line in path.read_text().splitlines()
         if line.strip() and json.loads(line).get("global_step", 0) <= max_step
     ]
-    _write_atomic(path, "".join(line + "\n" for line in kept))
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    """Replace a file in one step: readers (other processes, a crash) never see half."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    write_text_atomic(path, "".join(line + "\n" for line in kept))
 
 
 def _to_cpu(obj: Any) -> Any:
@@ -561,7 +554,7 @@ def train_loop(
             "package_version": __version__,
             "torch_version": torch.__version__,
         }
-        _write_atomic(out_dir / "config.json", json.dumps(_clean(run_config), indent=2) + "\n")
+        write_text_atomic(out_dir / "config.json", json.dumps(_clean(run_config), indent=2) + "\n")
         _truncate_jsonl(metrics_path, global_step)
         _truncate_jsonl(eval_path, global_step)
         if tensorboard:
