@@ -32,3 +32,20 @@ def tiny_model_dir(tmp_path_factory):
 def tiny_idefics_dir(tiny_model_dir):
     """The tiny Idefics v1 (the paper's model class) directory."""
     return tiny_model_dir("idefics")
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """torch on one thread for a module (request it from a module-scoped autouse fixture).
+
+    The trainer tests' nets are small: on 2 shared cores torch's second OpenMP thread mostly
+    spins, and a busy machine made the learning test 10x slower with it (180 s against
+    14 s). Module-wide, so module fixtures (reference runs) use the same thread count:
+    float reductions, and so exact-resume comparisons, depend on it.
+    """
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

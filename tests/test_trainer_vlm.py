@@ -20,15 +20,8 @@ OPTIONS = {"image_size": 32}
 
 
 @pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    # These nets are small: on 2 shared cores, torch's second OpenMP thread mostly spins,
-    # and a busy machine made the learning test 10x slower with it (180 s against 14 s).
-    # Module-wide, so module fixtures (reference runs) use the same thread count: float
-    # reductions, and so exact-resume comparisons, depend on it.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+def _one_thread_here(one_torch_thread):
+    """Every test and module fixture of this file runs on one torch thread."""
 
 
 @pytest.fixture(scope="module")
