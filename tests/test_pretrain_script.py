@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -45,3 +46,41 @@ def test_pretraining_is_seeded(tmp_path) -> None:
     assert [h["loss"] for h in a["history"]] == [h["loss"] for h in b["history"]]
     assert (tmp_path / "a" / "model.safetensors").read_bytes() == \
         (tmp_path / "b" / "model.safetensors").read_bytes()
+
+
+def test_action_samples_are_scored_as_the_agent_scores_them() -> None:
+    """An action sample's loss is minus the agent's (token-mean) Eq. 1 score of that action."""
+    import torch
+
+    from vlmagent.models.families import get_family
+    from vlmagent.pretrain.corpus import iter_corpus, parse_action_answer
+    from vlmagent.pretrain.train import (
+        PretrainConfig,
+        build_processor_and_model,
+        lm_loss,
+        make_scorers,
+    )
+    from vlmagent.prompts import PromptBuilder
+    from vlmagent.scoring import ActionScorer
+
+    samples = list(iter_corpus(40, seed=3, image_size=32))
+    cfg = PretrainConfig(hidden=32, layers=1, heads=2, intermediate=64, vocab_size=600)
+    processor, model = build_processor_and_model(
+        cfg, [s.prompt + s.answer for s in samples])
+    model.eval()
+    sample = next(s for s in samples if s.task == "action")
+    action = parse_action_answer(sample.answer)
+    assert action is not None
+
+    scorer, action_scorer = make_scorers(model, processor)
+    with torch.no_grad():
+        loss = lm_loss(scorer, sample.image[None], [sample.prompt], [sample.answer],
+                       action_scorer)
+        family = get_family("idefics")
+        agent_scorer = ActionScorer(model, processor, family, PromptBuilder(processor, family),
+                                    mode="full", action_norm="token")
+        agent_ll = agent_scorer.score(sample.image[None], [sample.description], [action])
+        whole = lm_loss(scorer, sample.image[None], [sample.prompt], [sample.answer])
+    assert float(loss) == pytest.approx(-float(agent_ll.log_likelihoods[0, 0]), abs=1e-5)
+    # Without the split, the template's tokens are in the mean: a different number.
+    assert abs(float(whole) - float(loss)) > 1e-3

@@ -66,6 +66,7 @@ from vlmagent.pretrain.oracle import (
     PICKUP,
     cell_kinds,
     env_task,
+    front_pos,
     frozenlake_best_actions,
     frozenlake_distances,
     frozenlake_trap_moves,
@@ -165,8 +166,11 @@ class CorpusConfig:
     """Samples drawn from one map or env reset, each with its own agent pose and task."""
     max_premoves: int = 6
     """MiniGrid: up to this many random macros move the agent away from the reset pose."""
-    facing_prob: float = 0.25
+    facing_prob: float = 0.2
     """MiniGrid: chance that the agent is put right in front of an object (target or not)."""
+    facing_target_prob: float = 0.15
+    """MiniGrid: chance that the agent is put right in front of a target of its mission (the
+    one state where "pick up" is right: rare on random poses, and the hardest to learn)."""
     paraphrase_prob: float = 0.75
     """Chance that a pickup mission's "pick up" is replaced by a verb of PICKUP_VERBS."""
     text_prob: float = 0.5
@@ -227,6 +231,10 @@ def _check_config(cfg: CorpusConfig, image_size: int) -> None:
         raise VlmAgentError(f"unknown corpus tasks {sorted(unknown)}; known: {TASK_NAMES}")
     if min(cfg.task_weights.values(), default=0) < 0 or sum(cfg.task_weights.values()) <= 0:
         raise VlmAgentError("task weights must be non-negative and not all zero")
+    if min(cfg.facing_prob, cfg.facing_target_prob) < 0 or (
+        cfg.facing_prob + cfg.facing_target_prob > 1
+    ):
+        raise VlmAgentError("facing probabilities must be non-negative and sum to at most 1")
     if cfg.poses_per_scene < 1:
         raise VlmAgentError(f"poses per scene must be at least 1, not {cfg.poses_per_scene}")
 
@@ -419,11 +427,12 @@ class _Generator:
         instrs = getattr(env, "instrs", None)
         located = instrs is not None and getattr(instrs.desc, "loc", None) is not None
         facing = _facing_poses(env.grid, kinds)
+        facing_target = [p for p in facing if front_pos(*p) in set(targets)]
         mission = env.mission
         m = re.match(r"^(?:go to|pick up|get to) (.+)$", mission)
         target_phrase = m.group(1) if m else None
         for _ in range(cfg.poses_per_scene):
-            x, y, d = self._pose(kinds, start, facing, located, rng)
+            x, y, d = self._pose(kinds, start, facing, facing_target, located, rng)
             env.agent_pos, env.agent_dir = (x, y), d
             said = mission
             if task == "pickup" and rng.random() < cfg.paraphrase_prob:
@@ -458,12 +467,16 @@ class _Generator:
         kinds: np.ndarray,
         start: tuple[int, int, int],
         facing: list[tuple[int, int, int]],
+        facing_target: list[tuple[int, int, int]],
         located: bool,
         rng: np.random.Generator,
     ) -> tuple[int, int, int]:
         if located:
             return start
-        if facing and rng.random() < self.cfg.facing_prob:
+        r = rng.random()
+        if facing_target and r < self.cfg.facing_target_prob:
+            return facing_target[int(rng.integers(len(facing_target)))]
+        if facing and r < self.cfg.facing_target_prob + self.cfg.facing_prob:
             return facing[int(rng.integers(len(facing)))]
         state = start
         for _ in range(int(rng.integers(self.cfg.max_premoves + 1))):

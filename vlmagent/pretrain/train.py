@@ -8,7 +8,9 @@ the image and the prompt, in exactly the prompt format the agent uses at run tim
 answer). So what pretraining optimises is, token for token, what zero-shot scoring reads.
 
 Departures from a textbook LM pretraining run, all deliberate:
-- Loss on the answer only (the prompt is context), as in instruction tuning.
+- Loss on the answer only (the prompt is context), as in instruction tuning; for the
+  ``action`` task only on the action's own tokens, the agent's action template being
+  context too (what Eq. 1 sums at run time).
 - Images are rendered at the env's resolution and shrunk by the model's own image
   processor, the same pipeline as at run time.
 - The tokenizer is a byte-level BPE trained on the corpus text itself (no other text exists).
@@ -117,12 +119,47 @@ class _Batches:
         return len(self.prompts)
 
 
-def lm_loss(scorer: Any, images: np.ndarray, prompts: list[str], answers: list[str]) -> Any:
-    """Mean over samples of the answer's mean token NLL (the scorer does the forward)."""
+def make_scorers(model: Any, processor: Any) -> tuple[Any, Any]:
+    """(scorer, action_scorer) that :func:`lm_loss` takes, both over ``model``.
+
+    ``scorer`` scores a whole answer after the whole user turn; ``action_scorer`` uses the
+    agent's own action template, so an action is scored exactly as the agent scores it.
+    """
+    from vlmagent.models.families import get_family
+    from vlmagent.prompts import PromptBuilder
+    from vlmagent.scoring import ActionScorer
+
+    family = get_family("idefics")
+    whole = PromptBuilder(processor, family, state_template="{}", action_template="{}")
+    agents = PromptBuilder(processor, family, state_template="{}")
+    return tuple(ActionScorer(model, processor, family, b, mode="prefix", action_norm="token")
+                 for b in (whole, agents))
+
+
+def lm_loss(
+    scorer: Any,
+    images: np.ndarray,
+    prompts: list[str],
+    answers: list[str],
+    action_scorer: Any | None = None,
+) -> Any:
+    """Mean over samples of the answer's mean token NLL (the scorer does the forward).
+
+    With ``action_scorer`` (a scorer whose action template is the agent's), an ``action``
+    sample's answer is split as the agent reads it: the template is context and only the
+    action's own tokens are scored (Eq. 1's terms). Otherwise the ~15 template tokens,
+    trivial to predict, would dilute the one decision that matters in the token mean.
+    """
+    from vlmagent.pretrain.corpus import parse_action_answer
     from vlmagent.scoring import merge_encoded
 
-    encs = [scorer.encode(images[i:i + 1], [prompts[i]], [answers[i]])
-            for i in range(len(prompts))]
+    encs = []
+    for i in range(len(prompts)):
+        action = parse_action_answer(answers[i]) if action_scorer is not None else None
+        if action is None:
+            encs.append(scorer.encode(images[i:i + 1], [prompts[i]], [answers[i]]))
+        else:
+            encs.append(action_scorer.encode(images[i:i + 1], [prompts[i]], [action]))
     out = scorer.score_encoded(merge_encoded(encs))  # (B, 1), token-normalised
     return -out.log_likelihoods.float().mean()
 
@@ -139,11 +176,8 @@ def pretrain(
     """
     import torch
 
-    from vlmagent.models.families import get_family
     from vlmagent.models.loading import quiet_libraries
     from vlmagent.pretrain.corpus import CorpusConfig, iter_corpus
-    from vlmagent.prompts import PromptBuilder
-    from vlmagent.scoring import ActionScorer
 
     quiet_libraries()
     if cfg.steps < 1 or cfg.batch_size < 1 or cfg.samples < cfg.batch_size:
@@ -159,10 +193,7 @@ def pretrain(
     t_corpus = time.perf_counter() - t0
     log(f"corpus: {len(data)} samples, tokenizer: {len(processor.tokenizer)} tokens "
         f"({t_corpus:.0f}s)")
-    family = get_family("idefics")
-    # The answer is the "action"; the prompt is the whole user turn.
-    builder = PromptBuilder(processor, family, state_template="{}", action_template="{}")
-    scorer = ActionScorer(model, processor, family, builder, mode="prefix", action_norm="token")
+    scorer, action_scorer = make_scorers(model, processor)
 
     n_params = sum(p.numel() for p in model.parameters())
     log(f"model: Idefics v1, {n_params:,} parameters")
@@ -189,7 +220,7 @@ def pretrain(
         for g in opt.param_groups:
             g["lr"] = lr_at(step)
         loss = lm_loss(scorer, data.images[idx], [data.prompts[i] for i in idx],
-                       [data.answers[i] for i in idx])
+                       [data.answers[i] for i in idx], action_scorer)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
