@@ -13,12 +13,15 @@ Two paths with the same result (tests assert it to 1e-5 in fp32):
 
 - ``"prefix"`` (default): the A prompts of a state share a token prefix (image +
   state prompt + assistant header + action template). It is run ONCE per state with
-  the KV cache; the cache is expanded over actions (``batch_repeat_interleave``, no
-  copy of a graph-carrying cache) and all B*A continuations are scored in one batched
-  call with explicit ``position_ids`` and mask = prefix mask + continuation mask.
-  Prefixes are left-padded so every state's last prefix token sits in the last column.
-  Gradients flow through the shared prefix. Idefics v1's gated cross-attention has no
-  cache, so its image features are computed once and passed (repeated) to both calls.
+  the KV cache; then the A continuations of each state are packed into one row and
+  scored in one batched call against that cache as is ("tree attention": a 4D mask
+  lets an action's tokens see the prefix and their own earlier tokens only; explicit
+  ``position_ids`` restart at the prefix length for every action). Nothing is copied
+  per action, which matters for memory at 9B and is ~1.3x faster than expanding the
+  cache over actions at 1M. Prefixes are left-padded so every state's last prefix
+  token sits in the last column. Gradients flow through the shared prefix. Idefics
+  v1's gated cross-attention has no cache, so its image features are computed once
+  and passed to both calls.
 - ``"full"`` (reference): one forward per (state, action) prompt, as the paper's code.
 
 Logits are computed only where they are needed (the positions predicting action
@@ -421,20 +424,40 @@ class ActionScorer:
             pre_mask[b, pmax - plen[b]:] = 1
         pre_pos = (pre_mask.cumsum(-1) - 1).clamp(min=0)
 
-        conts = [enc.seqs[b][a][plen[b]:] for b in range(b_count) for a in range(a_count)]
-        cmax = max(len(c) for c in conts)
-        n_rows = b_count * a_count
-        cont_ids = torch.full((n_rows, cmax), self._pad_id(), dtype=torch.long)
-        cont_mask = torch.zeros(n_rows, cmax, dtype=torch.long)
-        target = torch.zeros(n_rows, cmax, dtype=torch.bool)  # (B*A, C): action tokens
-        for r, c in enumerate(conts):
-            b, a = divmod(r, a_count)
-            cont_ids[r, :len(c)] = torch.tensor(c)
-            cont_mask[r, :len(c)] = 1
-            target[r, enc.act_start[b][a] - plen[b]:enc.act_end[b][a] - plen[b]] = True
-        cont_pos = torch.tensor(plen).repeat_interleave(a_count)[:, None] + torch.arange(cmax)
+        # All A continuations of a state are packed into ONE row ("tree attention"): a
+        # 4D mask lets each action's tokens see the state's prefix and their own earlier
+        # tokens only. The prefix cache is used as is (one row per state, no per-action
+        # copy of it), so the continuation pass costs B rows, not B*A.
+        conts = [[enc.seqs[b][a][plen[b]:] for a in range(a_count)] for b in range(b_count)]
+        tmax = max(sum(len(c) for c in row) for row in conts)
+        cont_ids = torch.full((b_count, tmax), self._pad_id(), dtype=torch.long)
+        cont_pos = torch.zeros(b_count, tmax, dtype=torch.long)
+        segment = torch.full((b_count, tmax), -1, dtype=torch.long)  # action of each token
+        tgt_b, tgt_p, tgt_src, tgt_row = [], [], [], []  # one entry per scored action token
+        for b in range(b_count):
+            o = 0
+            for a, c in enumerate(conts[b]):
+                n = len(c)
+                cont_ids[b, o:o + n] = torch.tensor(c)
+                cont_pos[b, o:o + n] = plen[b] + torch.arange(n)
+                segment[b, o:o + n] = a
+                for k in range(enc.act_start[b][a] - plen[b], enc.act_end[b][a] - plen[b]):
+                    # Token k of the continuation is predicted by the prefix's last token
+                    # (k == 0) or by the continuation's token k-1 (hidden index o+k below).
+                    tgt_b.append(b)
+                    tgt_p.append(o + k)
+                    tgt_src.append(o + k if k > 0 else 0)
+                    tgt_row.append(b * a_count + a)
+                o += n
+        same = (segment[:, :, None] == segment[:, None, :]) & (segment[:, :, None] >= 0)
+        causal = torch.ones(tmax, tmax, dtype=torch.bool).tril()
+        allowed = torch.cat([pre_mask.bool()[:, None, :].expand(b_count, tmax, pmax),
+                             same & causal], -1)  # (B, T, P + T)
+        dtype = self._dtype
+        mask4 = torch.zeros(allowed.shape, dtype=dtype).masked_fill(
+            ~allowed, torch.finfo(dtype).min)[:, None]  # additive, (B, 1, T, P + T)
 
-        pre_extra, cont_extra = self._prefix_extras(enc, plen, pmax, cmax)
+        pre_extra, cont_extra = self._prefix_extras(enc, plen, pmax, tmax, conts)
         from transformers import DynamicCache
 
         cache = DynamicCache(config=self._text_config())
@@ -444,37 +467,35 @@ class ActionScorer:
                                  device=dev)
         value_h = h_pre[torch.arange(b_count, device=dev), value_idx]  # (B, H)
 
-        cache.batch_repeat_interleave(a_count)
-        full_mask = torch.cat([pre_mask.repeat_interleave(a_count, 0), cont_mask], 1)
-        h_cont = self._run(cont_ids.to(dev), full_mask.to(dev), cont_pos.to(dev), cache,
-                           cont_extra).last_hidden_state  # (B*A, C, H)
-        # pred[:, k] predicts cont[:, k]: the prefix's last token, then the continuation.
-        last = h_pre[:, -1].repeat_interleave(a_count, 0)[:, None]  # (B*A, 1, H)
-        pred = torch.cat([last, h_cont[:, :-1]], 1)  # (B*A, C, H)
-        target = target.to(dev)
-        lp = self._token_logprobs(pred[target], cont_ids.to(dev)[target])  # (N,)
-        row_of = torch.arange(n_rows, device=dev)[:, None].expand(n_rows, cmax)[target]
-        sums = torch.zeros(n_rows, device=dev, dtype=lp.dtype).index_add(0, row_of, lp)
+        h_cont = self._run(cont_ids.to(dev), mask4.to(dev), cont_pos.to(dev), cache,
+                           cont_extra).last_hidden_state  # (B, T, H)
+        # hidden[:, 0] is the prefix's last token, hidden[:, 1 + j] the packed token j.
+        hidden = torch.cat([h_pre[:, -1:], h_cont], 1)  # (B, 1 + T, H)
+        tb = torch.tensor(tgt_b, device=dev)
+        lp = self._token_logprobs(hidden[tb, torch.tensor(tgt_src, device=dev)],
+                                  cont_ids.to(dev)[tb, torch.tensor(tgt_p, device=dev)])  # (N,)
+        n_rows = b_count * a_count
+        sums = torch.zeros(n_rows, device=dev, dtype=lp.dtype).index_add(
+            0, torch.tensor(tgt_row, device=dev), lp)
         return self._finish(sums.view(b_count, a_count), enc, value_h)
 
-    def _prefix_extras(self, enc: EncodedStates, plen: list[int], pmax: int, cmax: int
-                       ) -> tuple[dict[str, Any], dict[str, Any]]:
+    def _prefix_extras(self, enc: EncodedStates, plen: list[int], pmax: int, tmax: int,
+                       conts: list[list[list[int]]]) -> tuple[dict[str, Any], dict[str, Any]]:
         dev = self._device
-        b_count, a_count = enc.batch_size, enc.num_actions
+        b_count = enc.batch_size
         if self.family.name == "idefics":
             pv = None if enc.image_inputs is None else enc.image_inputs["pixel_values"]
             key, feats = self._idefics_features(pv, b_count)
             pre_img = torch.zeros(b_count, pmax, 1, dtype=torch.long)
-            cont_img = torch.zeros(b_count * a_count, cmax, 1, dtype=torch.long)
+            cont_img = torch.zeros(b_count, tmax, 1, dtype=torch.long)
             for b in range(b_count):
                 pre_img[b, pmax - plen[b]:, 0] = torch.tensor(enc.image_masks[b][0][:plen[b]])
-                for a in range(a_count):
-                    m = enc.image_masks[b][a][plen[b]:]
-                    cont_img[b * a_count + a, :len(m), 0] = torch.tensor(m)
+                packed = [m for a in range(len(conts[b]))
+                          for m in enc.image_masks[b][a][plen[b]:]]
+                cont_img[b, :len(packed), 0] = torch.tensor(packed, dtype=torch.long)
             return (
                 {key: feats, "image_attention_mask": pre_img.to(dev)},
-                {key: feats.repeat_interleave(a_count, 0),
-                 "image_attention_mask": cont_img.to(dev)},
+                {key: feats, "image_attention_mask": cont_img.to(dev)},
             )
         if enc.image_inputs is None:
             return {}, {}
