@@ -1,5 +1,5 @@
 """The bundled vlmagent-tiny: loads offline as the default model, round-trips, and its
-zero-shot policy beats the random agent on FrozenLake (fixed evaluation seeds)."""
+zero-shot policy beats the random agent on every benchmark (fixed evaluation seeds)."""
 
 from __future__ import annotations
 
@@ -10,12 +10,9 @@ from vlmagent.agents import make_agent
 from vlmagent.evaluate import evaluate
 from vlmagent.models.loading import bundled_model_dir, load_model
 
-#: Where zero-shot beats random by a margin that a CI-sized evaluation shows: on
-#: FrozenLake 0.65 vs 0.00 over 40 episodes. On fetch (0.282 vs 0.244) and
-#: gotoredballgrey (0.475 vs 0.454) the margin is within noise and 40 episodes take
-#: minutes, so they are measured in the model card, not asserted here.
-BENCHMARKS = ["frozenlake"]
-EPISODES = 20
+#: Episodes per benchmark: enough that on these fixed seeds the paired difference
+#: zero-shot - random is over two standard errors (see test_zero_shot_beats_random).
+EPISODES = {"frozenlake": 20, "fetch": 40, "gotoredballgrey": 40}
 
 
 def test_bundled_model_is_small_and_complete() -> None:
@@ -55,8 +52,18 @@ def test_processor_and_tokenizer_round_trip(tmp_path) -> None:
     assert np.array_equal(pixels(loaded.processor), pixels(again))
 
 
-@pytest.mark.parametrize("env", BENCHMARKS)
+@pytest.mark.parametrize("env", list(EPISODES))
 def test_zero_shot_beats_random(env: str) -> None:
-    zero = evaluate(make_agent("vlm", env=env), env, episodes=EPISODES, seed=0)
-    rand = evaluate(make_agent("random", env=env), env, episodes=EPISODES, seed=0)
-    assert zero.mean_return > rand.mean_return, (zero.mean_return, rand.mean_return)
+    """Zero-shot beats random on the same evaluation seeds, by more than noise.
+
+    Episodes are paired by seed (same map or layout); the mean of the per-seed differences
+    must exceed two standard errors of that mean, a one-sided test at about 2.3%. The
+    seeds are fixed, so the outcome is deterministic: this checks the bundled model, it
+    cannot flake.
+    """
+    n = EPISODES[env]
+    zero = evaluate(make_agent("vlm", env=env), env, episodes=n, seed=0)
+    rand = evaluate(make_agent("random", env=env), env, episodes=n, seed=0)
+    diff = np.array(zero.returns) - np.array(rand.returns)
+    stderr = diff.std(ddof=1) / np.sqrt(n)
+    assert diff.mean() > 2 * stderr, (zero.mean_return, rand.mean_return, stderr)

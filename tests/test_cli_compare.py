@@ -33,7 +33,14 @@ def test_grid_end_to_end_reuse_and_restart(tmp_path, tiny_idefics_dir) -> None:
     assert res.exit_code == 0, res.output
     result = json.loads(res.output.strip().splitlines()[-1])
     labels = set(result["envs"]["frozenlake"])
-    assert labels == {"VLM-PPO", "VLM zero-shot", "CNN-PPO", "Random"}
+    assert labels == {"VLM-PPO", "VLM zero-shot", "CNN-PPO", "Random", "VLM-PPO (eval)",
+                      "CNN-PPO (eval)"}
+    # Each trained policy is evaluated on the episodes its seed's zero-shot cell played.
+    for agent in ("vlm", "cnn"):
+        ev = json.loads((grid / "frozenlake" / f"{agent}-eval-seed2" / "result.json").read_text())
+        zs = json.loads((grid / "frozenlake" / "zeroshot-seed2" / "result.json").read_text())
+        assert ev["kind"] == "eval" and ev["checkpoint"].endswith(f"{agent}-seed2/final")
+        assert ev["seeds"] == zs["seeds"] and len(ev["returns"]) == 3
     with Image.open(grid / "compare.png") as im:
         assert im.size[0] > 100
     for row in result["table"]:
@@ -54,6 +61,16 @@ def test_grid_end_to_end_reuse_and_restart(tmp_path, tiny_idefics_dir) -> None:
     assert res.exit_code == 0, res.output
     assert metric_lines(vlm1) == reference
     assert (vlm1 / "final" / "vlmagent.json").is_file()
+
+    # A trained run whose evaluation is missing is evaluated, not retrained.
+    eval1 = grid / "frozenlake" / "vlm-eval-seed1" / "result.json"
+    want = json.loads(eval1.read_text())
+    eval1.unlink()
+    before = (vlm1 / "metrics.jsonl").stat().st_mtime_ns
+    res = invoke("compare", *common, "--agents", "vlm", "--total-steps", "128")
+    assert res.exit_code == 0, res.output
+    assert (vlm1 / "metrics.jsonl").stat().st_mtime_ns == before
+    assert json.loads(eval1.read_text())["returns"] == want["returns"]
 
 
 def test_compare_existing_run_dirs_and_bad_inputs(tmp_path) -> None:

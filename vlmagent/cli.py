@@ -937,7 +937,7 @@ def _run_grid(
                 progress.update(task, completed=m["global_step"], total=m["total_steps"])
 
             def on_episode(done: int, ret: float, length: int, task: Any = task) -> None:
-                progress.update(task, completed=done)
+                progress.update(task, completed=done, total=episodes)
 
             grid.run_cell(
                 cell,

@@ -2,10 +2,16 @@
 
 Layout under the output folder: ``ENV/AGENT-seedS/`` per cell, where AGENT is ``vlm``
 and ``cnn`` (PPO train runs: config.json, metrics.jsonl, checkpoints) or ``zeroshot`` and
-``random`` (result.json). What is already there is reused: a train run with a ``final/``
-checkpoint is skipped, one without is resumed exactly from its latest checkpoint (or
-restarted if it never wrote one), a result.json is skipped. So an interrupted grid
-continues where it stopped.
+``random`` (result.json). Each finished train run is also evaluated, its ``final/`` policy
+on the same episodes (same env seeds) as the zero-shot and random cells of that seed, in
+``ENV/AGENT-eval-seedS/result.json`` (``VLM-PPO (eval)`` in the table): the like-for-like
+comparison of all four agents, where the training curve's last points are few, noisy
+episodes of a policy that was still changing.
+
+What is already there is reused: a train run with a ``final/`` checkpoint is skipped (and
+evaluated if its result is missing), one without is resumed exactly from its latest
+checkpoint (or restarted if it never wrote one), a result.json is skipped. So an
+interrupted grid continues where it stopped.
 
 Each cell is made with the same library calls as ``vlmagent train`` / ``vlmagent
 zeroshot`` (:mod:`vlmagent.runs`): the grid adds no training logic of its own.
@@ -37,11 +43,17 @@ class Cell:
     def trains(self) -> bool:
         return self.agent in ("vlm", "cnn")
 
+    @property
+    def eval_path(self) -> Path:
+        """Train cells: the folder of the final policy's evaluation result."""
+        return self.path.parent / f"{self.agent}-eval-seed{self.seed}"
+
     def state(self) -> str:
-        """``done``, ``resume`` (a train run with checkpoints but no final), or ``new``."""
+        """``done``, ``evaluate`` (trained, final policy not evaluated yet), ``resume`` (a
+        train run with checkpoints but no final), or ``new``."""
         if self.trains:
             if (self.path / "final" / "vlmagent.json").is_file():
-                return "done"
+                return "done" if (self.eval_path / "result.json").is_file() else "evaluate"
             if (self.path / "checkpoints").is_dir() and any((self.path / "checkpoints").iterdir()):
                 return "resume"
             return "new"
@@ -93,22 +105,33 @@ def run_cell(
     vlm_opts = {"model": model} if model else {}
     if cell.trains:
         if state == "resume":
-            return runs.continue_training(cell.path, total_steps=total_steps, on_update=on_update)
-        if cell.path.exists():  # a run that died before its first checkpoint: start over
-            shutil.rmtree(cell.path)
-        config = runs.ppo_config(
-            cell.agent, preset, {"total_steps": total_steps, "seed": cell.seed}
-        )
-        options = vlm_opts if cell.agent == "vlm" else {}
-        return runs.start_training(
-            cell.agent,
-            cell.env,
-            config,
-            cell.path,
-            env_options=env_opts,
-            agent_options=options,
-            on_update=on_update,
-        )
+            runs.continue_training(cell.path, total_steps=total_steps, on_update=on_update)
+        elif state == "new":
+            if cell.path.exists():  # a run that died before its first checkpoint: start over
+                shutil.rmtree(cell.path)
+            config = runs.ppo_config(
+                cell.agent, preset, {"total_steps": total_steps, "seed": cell.seed}
+            )
+            options = vlm_opts if cell.agent == "vlm" else {}
+            runs.start_training(
+                cell.agent,
+                cell.env,
+                config,
+                cell.path,
+                env_options=env_opts,
+                agent_options=options,
+                on_update=on_update,
+            )
+        final = cell.path / "final"
+        agent, info = runs.load_for_eval(final)
+        stats = evaluate(agent, cell.env, episodes=episodes, seed=cell.seed,
+                         env_options=dict(info.get("env_options") or env_opts),
+                         on_episode=on_episode)
+        row = runs.result_row("eval", cell.env, agent.kind, runs.agent_model(agent), cell.seed,
+                              False, stats, checkpoint=str(final.resolve()),
+                              global_step=info.get("global_step"))
+        write_json_atomic(cell.eval_path / "result.json", row)
+        return row
     kind = "vlm" if cell.agent == "zeroshot" else "random"
     agent = runs.build_agent(kind, cell.env, env_opts, vlm_opts if kind == "vlm" else {}, cell.seed)
     stats = evaluate(
