@@ -1,6 +1,12 @@
-"""Pretrain the bundled model ``vlmagent-tiny`` from scratch (seeded, CPU).
+"""Pretrain the bundled model ``vlmagent-tiny`` (seeded, CPU): from scratch, or on from ``--init``.
 
-    python scripts/pretrain_tiny.py --out vlmagent/assets/vlmagent-tiny
+The bundled model is (the model card has the time and the results)::
+
+    python scripts/pretrain_tiny.py --out vlmagent/assets/vlmagent-tiny --samples 80000 \
+        --steps 4000 --hidden 64 --intermediate 256 --threads 1
+
+``--init DIR`` continues from a model directory (its tokenizer and weights) instead, for a
+further stage on another corpus seed or mix.
 
 Generates the synthetic corpus from NON-benchmark gridworld scenes
 (:mod:`vlmagent.pretrain.corpus`), trains a byte-level BPE tokenizer and an Idefics v1

@@ -84,3 +84,28 @@ def test_action_samples_are_scored_as_the_agent_scores_them() -> None:
     assert float(loss) == pytest.approx(-float(agent_ll.log_likelihoods[0, 0]), abs=1e-5)
     # Without the split, the template's tokens are in the mean: a different number.
     assert abs(float(whole) - float(loss)) > 1e-3
+
+
+def test_a_second_stage_continues_from_a_model_dir(tmp_path) -> None:
+    import torch
+
+    from vlmagent.errors import VlmAgentError
+    from vlmagent.pretrain.train import PretrainConfig, pretrain
+
+    cfg = PretrainConfig(samples=64, steps=2, batch_size=8, hidden=64, layers=1, intermediate=128,
+                         vocab_size=600, log_every=1)
+    first = pretrain(cfg, tmp_path / "a", log=lambda s: None)
+    # lr 0: the second stage must write back exactly the weights it started from.
+    second = pretrain(PretrainConfig(samples=64, steps=2, batch_size=8, log_every=1, seed=1,
+                                     lr=0.0, init=str(tmp_path / "a")), tmp_path / "b",
+                      log=lambda s: None)
+    assert second["parameters"] == first["parameters"]  # the size fields were ignored
+    assert (tmp_path / "b" / "tokenizer.json").read_bytes() == \
+        (tmp_path / "a" / "tokenizer.json").read_bytes()
+    from safetensors.torch import load_file
+
+    a, b = (load_file(tmp_path / d / "model.safetensors") for d in ("a", "b"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(VlmAgentError, match="not a model directory"):
+        pretrain(PretrainConfig(samples=64, steps=1, batch_size=8, init=str(tmp_path)),
+                 tmp_path / "c", log=lambda s: None)

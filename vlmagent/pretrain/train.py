@@ -71,6 +71,9 @@ class PretrainConfig:
     """Steps between log lines."""
     corpus_overrides: dict[str, Any] = field(default_factory=dict)
     """Fields of :class:`vlmagent.pretrain.corpus.CorpusConfig` to change."""
+    init: str = ""
+    """Continue from this model directory (its tokenizer and weights; the size fields are
+    then ignored) instead of training a tokenizer and a model from scratch."""
 
 
 def _chat_texts(samples: Iterable[Any]) -> list[str]:
@@ -91,6 +94,18 @@ def build_processor_and_model(cfg: PretrainConfig, tokenizer_texts: list[str]) -
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed)
         model, processor = build_idefics(size, tok, cfg.image_size, cfg.patch_size)
+    return processor, model
+
+
+def load_processor_and_model(path: str | Path) -> tuple[Any, Any]:
+    """An Idefics v1 model directory (e.g. an earlier stage), loaded for further training."""
+    from transformers import AutoProcessor, IdeficsForVisionText2Text
+
+    path = Path(path)
+    if not (path / "config.json").is_file():
+        raise VlmAgentError(f"--init {path}: not a model directory (no config.json)")
+    processor = AutoProcessor.from_pretrained(path, local_files_only=True)
+    model = IdeficsForVisionText2Text.from_pretrained(path, local_files_only=True)
     return processor, model
 
 
@@ -186,10 +201,13 @@ def pretrain(
     corpus_cfg = CorpusConfig(**cfg.corpus_overrides)
     # Two passes over the same seeded stream: texts for the tokenizer, then the model inputs
     # (cheaper in memory than holding every full-size frame).
-    texts = _chat_texts(iter_corpus(cfg.samples, cfg.seed, cfg.render_size, corpus_cfg))
-    processor, model = build_processor_and_model(cfg, texts)
+    if cfg.init:
+        processor, model = load_processor_and_model(cfg.init)
+    else:
+        texts = _chat_texts(iter_corpus(cfg.samples, cfg.seed, cfg.render_size, corpus_cfg))
+        processor, model = build_processor_and_model(cfg, texts)
     data = _Batches(iter_corpus(cfg.samples, cfg.seed, cfg.render_size, corpus_cfg),
-                    cfg.image_size)
+                    int(model.config.vision_config.image_size))
     t_corpus = time.perf_counter() - t0
     log(f"corpus: {len(data)} samples, tokenizer: {len(processor.tokenizer)} tokens "
         f"({t_corpus:.0f}s)")
