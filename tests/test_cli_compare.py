@@ -3,7 +3,12 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 
 from PIL import Image
 from typer.testing import CliRunner
@@ -86,3 +91,25 @@ def test_compare_existing_run_dirs_and_bad_inputs(tmp_path) -> None:
     assert res.exit_code == 2 and "metrics.jsonl" in res.output
     res = invoke("compare", "--env", "fetch", "--agents", "bogus", "--out", tmp_path / "g")
     assert res.exit_code == 2 and "unknown agents" in res.output
+
+
+def test_ctrl_c_stops_the_grid_at_the_interrupted_cell(tmp_path) -> None:
+    grid = tmp_path / "grid"
+    cmd = [sys.executable, "-m", "vlmagent", "compare", "--env", "frozenlake", "--agents",
+           "cnn", "--seeds", "2", "--total-steps", "1000000", "--image-size", "48",
+           "--out", str(grid), "--json"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    metrics = grid / "frozenlake" / "cnn-seed1" / "metrics.jsonl"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (metrics.exists() and metrics.read_text().count("\n")):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr
+    assert "Traceback" not in stderr
+    # Stopped at the interrupted cell: its checkpoint is there, seed 2 was not started,
+    # nothing was evaluated.
+    assert any((grid / "frozenlake" / "cnn-seed1" / "checkpoints").iterdir())
+    assert not (grid / "frozenlake" / "cnn-seed2").exists()
+    assert not (grid / "frozenlake" / "cnn-eval-seed1").exists()

@@ -939,7 +939,7 @@ def _run_grid(
             def on_episode(done: int, ret: float, length: int, task: Any = task) -> None:
                 progress.update(task, completed=done, total=episodes)
 
-            grid.run_cell(
+            result = grid.run_cell(
                 cell,
                 total_steps=total_steps,
                 episodes=episodes,
@@ -948,6 +948,10 @@ def _run_grid(
                 on_update=on_update,
                 on_episode=on_episode,
             )
+            if getattr(result, "interrupted", False):  # Ctrl-C: saved; rerun to continue
+                progress.stop()
+                typer.echo(f"{result.message}\ngrid stopped; run the same command to continue")
+                raise typer.Exit(130)
             progress.remove_task(task)
             progress.advance(overall)
 

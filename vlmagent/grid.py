@@ -104,8 +104,10 @@ def run_cell(
         return None
     vlm_opts = {"model": model} if model else {}
     if cell.trains:
+        result = None
         if state == "resume":
-            runs.continue_training(cell.path, total_steps=total_steps, on_update=on_update)
+            result = runs.continue_training(cell.path, total_steps=total_steps,
+                                            on_update=on_update)
         elif state == "new":
             if cell.path.exists():  # a run that died before its first checkpoint: start over
                 shutil.rmtree(cell.path)
@@ -113,7 +115,7 @@ def run_cell(
                 cell.agent, preset, {"total_steps": total_steps, "seed": cell.seed}
             )
             options = vlm_opts if cell.agent == "vlm" else {}
-            runs.start_training(
+            result = runs.start_training(
                 cell.agent,
                 cell.env,
                 config,
@@ -122,6 +124,8 @@ def run_cell(
                 agent_options=options,
                 on_update=on_update,
             )
+        if result is not None and result.interrupted:
+            return result  # interrupted: no final policy to evaluate yet
         final = cell.path / "final"
         agent, info = runs.load_for_eval(final)
         stats = evaluate(agent, cell.env, episodes=episodes, seed=cell.seed,
