@@ -49,3 +49,21 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+def _default_sigint() -> None:
+    """Popen preexec_fn: give the child the default SIGINT disposition.
+
+    A shell that starts the test run in the background sets SIGINT to "ignore", which
+    children inherit; Python then installs no KeyboardInterrupt handler, and a Ctrl-C test
+    would wait for a child that never stops.
+    """
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+@pytest.fixture
+def default_sigint():
+    """The ``preexec_fn`` for subprocesses that a test stops with SIGINT (Ctrl-C)."""
+    return _default_sigint

@@ -93,13 +93,14 @@ def test_compare_existing_run_dirs_and_bad_inputs(tmp_path) -> None:
     assert res.exit_code == 2 and "unknown agents" in res.output
 
 
-def test_ctrl_c_stops_the_grid_at_the_interrupted_cell(tmp_path) -> None:
+def test_ctrl_c_stops_the_grid_at_the_interrupted_cell(tmp_path, default_sigint) -> None:
     grid = tmp_path / "grid"
     cmd = [sys.executable, "-m", "vlmagent", "compare", "--env", "frozenlake", "--agents",
            "cnn", "--seeds", "2", "--total-steps", "1000000", "--image-size", "48",
            "--out", str(grid), "--json"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                            preexec_fn=default_sigint)
     metrics = grid / "frozenlake" / "cnn-seed1" / "metrics.jsonl"
     deadline = time.time() + 120
     while time.time() < deadline and not (metrics.exists() and metrics.read_text().count("\n")):

@@ -96,7 +96,7 @@ def test_resume_extends_a_run_like_an_uninterrupted_one(tiny_idefics_dir, tmp_pa
     assert len(lines(tmp_path / "a")) == 3
 
 
-def test_ctrl_c_saves_a_checkpoint_and_says_how_to_resume(tmp_path) -> None:
+def test_ctrl_c_saves_a_checkpoint_and_says_how_to_resume(tmp_path, default_sigint) -> None:
     out = tmp_path / "run"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(
@@ -104,6 +104,7 @@ def test_ctrl_c_saves_a_checkpoint_and_says_how_to_resume(tmp_path) -> None:
          "--cnn-image-size", "40", *SMALL, "--total-steps", "1000000", "--out", str(out),
          "--json"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+        preexec_fn=default_sigint,
     )
     deadline = time.time() + 120
     while time.time() < deadline:
