@@ -457,7 +457,7 @@ class ActionScorer:
         mask4 = torch.zeros(allowed.shape, dtype=dtype).masked_fill(
             ~allowed, torch.finfo(dtype).min)[:, None]  # additive, (B, 1, T, P + T)
 
-        pre_extra, cont_extra = self._prefix_extras(enc, plen, pmax, tmax, conts)
+        pre_extra, cont_extra = self._prefix_extras(enc, plen, pmax, tmax)
         from transformers import DynamicCache
 
         cache = DynamicCache(config=self._text_config())
@@ -479,10 +479,10 @@ class ActionScorer:
             0, torch.tensor(tgt_row, device=dev), lp)
         return self._finish(sums.view(b_count, a_count), enc, value_h)
 
-    def _prefix_extras(self, enc: EncodedStates, plen: list[int], pmax: int, tmax: int,
-                       conts: list[list[list[int]]]) -> tuple[dict[str, Any], dict[str, Any]]:
+    def _prefix_extras(self, enc: EncodedStates, plen: list[int], pmax: int, tmax: int
+                       ) -> tuple[dict[str, Any], dict[str, Any]]:
         dev = self._device
-        b_count = enc.batch_size
+        b_count, a_count = enc.batch_size, enc.num_actions
         if self.family.name == "idefics":
             pv = None if enc.image_inputs is None else enc.image_inputs["pixel_values"]
             key, feats = self._idefics_features(pv, b_count)
@@ -490,8 +490,7 @@ class ActionScorer:
             cont_img = torch.zeros(b_count, tmax, 1, dtype=torch.long)
             for b in range(b_count):
                 pre_img[b, pmax - plen[b]:, 0] = torch.tensor(enc.image_masks[b][0][:plen[b]])
-                packed = [m for a in range(len(conts[b]))
-                          for m in enc.image_masks[b][a][plen[b]:]]
+                packed = [m for a in range(a_count) for m in enc.image_masks[b][a][plen[b]:]]
                 cont_img[b, :len(packed), 0] = torch.tensor(packed, dtype=torch.long)
             return (
                 {key: feats, "image_attention_mask": pre_img.to(dev)},

@@ -427,7 +427,8 @@ class _Generator:
         instrs = getattr(env, "instrs", None)
         located = instrs is not None and getattr(instrs.desc, "loc", None) is not None
         facing = _facing_poses(env.grid, kinds)
-        facing_target = [p for p in facing if front_pos(*p) in set(targets)]
+        target_cells = set(targets)
+        facing_target = [p for p in facing if front_pos(*p) in target_cells]
         mission = env.mission
         m = re.match(r"^(?:go to|pick up|get to) (.+)$", mission)
         target_phrase = m.group(1) if m else None
