@@ -115,7 +115,8 @@ ScoringOpt = Annotated[
     str,
     typer.Option(
         "--scoring",
-        help="'prefix': shared-prefix KV cache (fast); 'full': one forward per action (reference).",
+        help="'prefix': shared prefix, one packed forward per state (fast); "
+        "'full': one forward per action (reference).",
     ),
 ]
 ActionNormOpt = Annotated[

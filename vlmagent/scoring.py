@@ -12,16 +12,14 @@ over template + action tokens; we do Eq. 1 as written.
 Two paths with the same result (tests assert it to 1e-5 in fp32):
 
 - ``"prefix"`` (default): the A prompts of a state share a token prefix (image +
-  state prompt + assistant header + action template). It is run ONCE per state with
-  the KV cache; then the A continuations of each state are packed into one row and
-  scored in one batched call against that cache as is ("tree attention": a 4D mask
-  lets an action's tokens see the prefix and their own earlier tokens only; explicit
-  ``position_ids`` restart at the prefix length for every action). Nothing is copied
-  per action, which matters for memory at 9B and is ~1.3x faster than expanding the
-  cache over actions at 1M. Prefixes are left-padded so every state's last prefix
-  token sits in the last column. Gradients flow through the shared prefix. Idefics
-  v1's gated cross-attention has no cache, so its image features are computed once
-  and passed to both calls.
+  state prompt + assistant header + action template). Each state is ONE packed row:
+  the prefix once, then the A continuations one after another, scored in a single
+  forward ("tree attention": a 4D mask lets an action's tokens see the prefix and
+  their own earlier tokens only; explicit ``position_ids`` restart at the prefix
+  length for every action). Nothing is run or stored per action, so the cost is
+  about that of one prompt per state. Gradients flow through the shared prefix. (An
+  earlier version ran the prefix with a KV cache and the continuations in a second
+  call; one pass is 1.2x faster on the rollout at 1M parameters, no cache needed.)
 - ``"full"`` (reference): one forward per (state, action) prompt, as the paper's code.
 
 Logits are computed only where they are needed (the positions predicting action
@@ -333,11 +331,10 @@ class ActionScorer:
             feats = dec.perceiver_resampler(feats)
         return key, feats  # (B, S, D): one image per state
 
-    def _run(self, ids: torch.Tensor, mask: torch.Tensor, pos: torch.Tensor, cache: Any,
+    def _run(self, ids: torch.Tensor, mask: torch.Tensor, pos: torch.Tensor,
              extra: dict[str, Any]) -> Any:
         return self._decoder()(
-            input_ids=ids, attention_mask=mask, position_ids=pos, cache=cache,
-            use_cache=cache is not None, **extra,
+            input_ids=ids, attention_mask=mask, position_ids=pos, use_cache=False, **extra,
         )
 
     def _finish(self, lp_sum: torch.Tensor, enc: EncodedStates, value_h: torch.Tensor
@@ -382,7 +379,7 @@ class ActionScorer:
                 mask = torch.ones_like(ids)
                 pos = torch.arange(len(seq), device=dev)[None]
                 extra = self._extra_single(enc, b, a)
-                hidden = self._run(ids, mask, pos, None, extra).last_hidden_state[0]  # (T, H)
+                hidden = self._run(ids, mask, pos, extra).last_hidden_state[0]  # (T, H)
                 s, e = enc.act_start[b][a], enc.act_end[b][a]
                 row.append(self._token_logprobs(hidden[s - 1:e - 1], ids[0, s:e]).sum())
                 if a == 0:
@@ -416,89 +413,72 @@ class ActionScorer:
             if lcp <= enc.value_pos[b]:
                 raise VlmAgentError("the action prompts of a state diverge inside the state prompt")
             plen.append(lcp)
-        pmax = max(plen)
-        pre_ids = torch.full((b_count, pmax), self._pad_id(), dtype=torch.long)
-        pre_mask = torch.zeros(b_count, pmax, dtype=torch.long)
-        for b in range(b_count):  # left padding
-            pre_ids[b, pmax - plen[b]:] = torch.tensor(enc.seqs[b][0][:plen[b]])
-            pre_mask[b, pmax - plen[b]:] = 1
-        pre_pos = (pre_mask.cumsum(-1) - 1).clamp(min=0)
 
-        # All A continuations of a state are packed into ONE row ("tree attention"): a
-        # 4D mask lets each action's tokens see the state's prefix and their own earlier
-        # tokens only. The prefix cache is used as is (one row per state, no per-action
-        # copy of it), so the continuation pass costs B rows, not B*A.
-        conts = [[enc.seqs[b][a][plen[b]:] for a in range(a_count)] for b in range(b_count)]
-        tmax = max(sum(len(c) for c in row) for row in conts)
-        cont_ids = torch.full((b_count, tmax), self._pad_id(), dtype=torch.long)
-        cont_pos = torch.zeros(b_count, tmax, dtype=torch.long)
-        segment = torch.full((b_count, tmax), -1, dtype=torch.long)  # action of each token
+        # One row per state: [prefix | continuation of action 0 | ... of action A-1 | pad].
+        # ``segment`` is -2 on the prefix, the action's index on its continuation, -1 on
+        # padding. A token may attend to an earlier token of its own segment or to the
+        # prefix; explicit positions restart at the prefix length for every action.
+        rows = [enc.seqs[b][0][:plen[b]] + [t for a in range(a_count)
+                                            for t in enc.seqs[b][a][plen[b]:]]
+                for b in range(b_count)]
+        lmax = max(len(r) for r in rows)
+        ids = torch.full((b_count, lmax), self._pad_id(), dtype=torch.long)
+        pos = torch.zeros(b_count, lmax, dtype=torch.long)
+        segment = torch.full((b_count, lmax), -1, dtype=torch.long)
         tgt_b, tgt_p, tgt_src, tgt_row = [], [], [], []  # one entry per scored action token
         for b in range(b_count):
-            o = 0
-            for a, c in enumerate(conts[b]):
-                n = len(c)
-                cont_ids[b, o:o + n] = torch.tensor(c)
-                cont_pos[b, o:o + n] = plen[b] + torch.arange(n)
+            p = plen[b]
+            ids[b, :len(rows[b])] = torch.tensor(rows[b])
+            pos[b, :p] = torch.arange(p)
+            segment[b, :p] = -2
+            o = p
+            for a in range(a_count):
+                n = len(enc.seqs[b][a]) - p
+                pos[b, o:o + n] = p + torch.arange(n)
                 segment[b, o:o + n] = a
-                for k in range(enc.act_start[b][a] - plen[b], enc.act_end[b][a] - plen[b]):
-                    # Token k of the continuation is predicted by the prefix's last token
-                    # (k == 0) or by the continuation's token k-1 (hidden index o+k below).
+                for k in range(enc.act_start[b][a] - p, enc.act_end[b][a] - p):
+                    # Continuation token k is predicted by the prefix's last token (k == 0)
+                    # or by the continuation's token k - 1.
                     tgt_b.append(b)
                     tgt_p.append(o + k)
-                    tgt_src.append(o + k if k > 0 else 0)
+                    tgt_src.append(o + k - 1 if k > 0 else p - 1)
                     tgt_row.append(b * a_count + a)
                 o += n
-        same = (segment[:, :, None] == segment[:, None, :]) & (segment[:, :, None] >= 0)
-        causal = torch.ones(tmax, tmax, dtype=torch.bool).tril()
-        allowed = torch.cat([pre_mask.bool()[:, None, :].expand(b_count, tmax, pmax),
-                             same & causal], -1)  # (B, T, P + T)
+        q, k_ = segment[:, :, None], segment[:, None, :]
+        causal = torch.ones(lmax, lmax, dtype=torch.bool).tril()
+        allowed = causal & (q >= -2) & ((k_ == -2) & (q != -1) | (k_ == q) & (q >= 0))
+        allowed |= torch.eye(lmax, dtype=torch.bool)  # padding attends to itself (no NaN)
         dtype = self._dtype
         mask4 = torch.zeros(allowed.shape, dtype=dtype).masked_fill(
-            ~allowed, torch.finfo(dtype).min)[:, None]  # additive, (B, 1, T, P + T)
+            ~allowed, torch.finfo(dtype).min)[:, None]  # additive, (B, 1, L, L)
 
-        pre_extra, cont_extra = self._prefix_extras(enc, plen, pmax, tmax)
-        from transformers import DynamicCache
-
-        cache = DynamicCache(config=self._text_config())
-        out = self._run(pre_ids.to(dev), pre_mask.to(dev), pre_pos.to(dev), cache, pre_extra)
-        h_pre = out.last_hidden_state  # (B, P, H)
-        value_idx = torch.tensor([pmax - plen[b] + enc.value_pos[b] for b in range(b_count)],
-                                 device=dev)
-        value_h = h_pre[torch.arange(b_count, device=dev), value_idx]  # (B, H)
-
-        h_cont = self._run(cont_ids.to(dev), mask4.to(dev), cont_pos.to(dev), cache,
-                           cont_extra).last_hidden_state  # (B, T, H)
-        # hidden[:, 0] is the prefix's last token, hidden[:, 1 + j] the packed token j.
-        hidden = torch.cat([h_pre[:, -1:], h_cont], 1)  # (B, 1 + T, H)
+        extra = self._prefix_extras(enc, rows, plen, lmax)
+        hidden = self._run(ids.to(dev), mask4.to(dev), pos.to(dev), extra).last_hidden_state
+        value_h = hidden[torch.arange(b_count, device=dev),
+                         torch.tensor(enc.value_pos, device=dev)]  # (B, H)
         tb = torch.tensor(tgt_b, device=dev)
         lp = self._token_logprobs(hidden[tb, torch.tensor(tgt_src, device=dev)],
-                                  cont_ids.to(dev)[tb, torch.tensor(tgt_p, device=dev)])  # (N,)
-        n_rows = b_count * a_count
-        sums = torch.zeros(n_rows, device=dev, dtype=lp.dtype).index_add(
+                                  ids.to(dev)[tb, torch.tensor(tgt_p, device=dev)])  # (N,)
+        sums = torch.zeros(b_count * a_count, device=dev, dtype=lp.dtype).index_add(
             0, torch.tensor(tgt_row, device=dev), lp)
         return self._finish(sums.view(b_count, a_count), enc, value_h)
 
-    def _prefix_extras(self, enc: EncodedStates, plen: list[int], pmax: int, tmax: int
-                       ) -> tuple[dict[str, Any], dict[str, Any]]:
+    def _prefix_extras(self, enc: EncodedStates, rows: list[list[int]], plen: list[int],
+                       lmax: int) -> dict[str, Any]:
+        """The packed rows' image inputs (Idefics v1: features and per-token image mask)."""
         dev = self._device
-        b_count, a_count = enc.batch_size, enc.num_actions
         if self.family.name == "idefics":
             pv = None if enc.image_inputs is None else enc.image_inputs["pixel_values"]
-            key, feats = self._idefics_features(pv, b_count)
-            pre_img = torch.zeros(b_count, pmax, 1, dtype=torch.long)
-            cont_img = torch.zeros(b_count, tmax, 1, dtype=torch.long)
-            for b in range(b_count):
-                pre_img[b, pmax - plen[b]:, 0] = torch.tensor(enc.image_masks[b][0][:plen[b]])
-                packed = [m for a in range(a_count) for m in enc.image_masks[b][a][plen[b]:]]
-                cont_img[b, :len(packed), 0] = torch.tensor(packed, dtype=torch.long)
-            return (
-                {key: feats, "image_attention_mask": pre_img.to(dev)},
-                {key: feats, "image_attention_mask": cont_img.to(dev)},
-            )
+            key, feats = self._idefics_features(pv, enc.batch_size)
+            img = torch.zeros(enc.batch_size, lmax, 1, dtype=torch.long)
+            for b, row in enumerate(rows):
+                masks = enc.image_masks[b]
+                packed = masks[0][:plen[b]] + [m for mask in masks for m in mask[plen[b]:]]
+                img[b, :len(row), 0] = torch.tensor(packed, dtype=torch.long)
+            return {key: feats, "image_attention_mask": img.to(dev)}
         if enc.image_inputs is None:
-            return {}, {}
-        return {k: v.to(dev) for k, v in enc.image_inputs.items()}, {}
+            return {}
+        return {k: v.to(dev) for k, v in enc.image_inputs.items()}
 
     def _pad_id(self) -> int:
         pid = self.tokenizer.pad_token_id

@@ -49,7 +49,8 @@ class VLMConfig:
     model: str = DEFAULT_MODEL
     """Hugging Face hub id, local model directory, or ``tiny`` (the bundled model)."""
     scoring: str = "prefix"
-    """``prefix`` (shared-prefix KV cache, default) or ``full`` (one forward per prompt)."""
+    """``prefix`` (shared prefix, one packed forward per state; default) or ``full``
+    (one forward per prompt)."""
     action_norm: str = "sum"
     """``sum`` (Eq. 1), ``token`` or ``word`` (divide by the action's token/word count)."""
     dtype: str = "auto"
