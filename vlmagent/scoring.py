@@ -41,6 +41,7 @@ token needs no expansion, so its inputs are built here entirely.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -405,11 +406,8 @@ class ActionScorer:
         # past the first action token (its logit comes from the last prefix token).
         plen = []
         for b in range(b_count):
-            row = enc.seqs[b]
-            n = min(min(len(s) for s in row), min(enc.act_start[b]))
-            lcp = 0
-            while lcp < n and all(s[lcp] == row[0][lcp] for s in row):
-                lcp += 1
+            # commonprefix compares any sequences element-wise (not only paths).
+            lcp = min(len(os.path.commonprefix(enc.seqs[b])), min(enc.act_start[b]))
             if lcp <= enc.value_pos[b]:
                 raise VlmAgentError("the action prompts of a state diverge inside the state prompt")
             plen.append(lcp)
