@@ -31,10 +31,10 @@ def test_grid_end_to_end_reuse_and_restart(tmp_path, tiny_idefics_dir) -> None:
     grid = tmp_path / "grid"
     common = ["--env", "frozenlake", "--seeds", "2", "--image-size", "48", "--out", grid,
               "--model", tiny_idefics_dir, "--episodes", "3", "--json"]
-    # The CNN preset's update is 1024 steps; the CPU VLM preset's is 128.
+    # The CNN preset's update is 1024 steps; the CPU VLM preset's is 256 (8 envs x 32).
     res = invoke("compare", *common, "--agents", "cnn,zeroshot,random", "--total-steps", "1024")
     assert res.exit_code == 0, res.output
-    res = invoke("compare", *common, "--agents", "vlm", "--total-steps", "128")
+    res = invoke("compare", *common, "--agents", "vlm", "--total-steps", "256")
     assert res.exit_code == 0, res.output
     result = json.loads(res.output.strip().splitlines()[-1])
     labels = set(result["envs"]["frozenlake"])
@@ -54,7 +54,7 @@ def test_grid_end_to_end_reuse_and_restart(tmp_path, tiny_idefics_dir) -> None:
     # Everything is there: a rerun trains nothing and gives the same table.
     vlm1 = grid / "frozenlake" / "vlm-seed1"
     before = (vlm1 / "metrics.jsonl").stat().st_mtime_ns
-    again = invoke("compare", *common, "--agents", "vlm,cnn,zeroshot,random", "--total-steps", "128")
+    again = invoke("compare", *common, "--agents", "vlm,cnn,zeroshot,random", "--total-steps", "256")
     assert again.exit_code == 0, again.output
     assert (vlm1 / "metrics.jsonl").stat().st_mtime_ns == before
     assert json.loads(again.output.strip().splitlines()[-1])["table"] == result["table"]
@@ -62,7 +62,7 @@ def test_grid_end_to_end_reuse_and_restart(tmp_path, tiny_idefics_dir) -> None:
     # A run that died before its final checkpoint is redone, and comes out the same.
     reference = metric_lines(vlm1)
     shutil.rmtree(vlm1 / "final")
-    res = invoke("compare", *common, "--agents", "vlm", "--total-steps", "128")
+    res = invoke("compare", *common, "--agents", "vlm", "--total-steps", "256")
     assert res.exit_code == 0, res.output
     assert metric_lines(vlm1) == reference
     assert (vlm1 / "final" / "vlmagent.json").is_file()
@@ -72,7 +72,7 @@ def test_grid_end_to_end_reuse_and_restart(tmp_path, tiny_idefics_dir) -> None:
     want = json.loads(eval1.read_text())
     eval1.unlink()
     before = (vlm1 / "metrics.jsonl").stat().st_mtime_ns
-    res = invoke("compare", *common, "--agents", "vlm", "--total-steps", "128")
+    res = invoke("compare", *common, "--agents", "vlm", "--total-steps", "256")
     assert res.exit_code == 0, res.output
     assert (vlm1 / "metrics.jsonl").stat().st_mtime_ns == before
     assert json.loads(eval1.read_text())["returns"] == want["returns"]

@@ -137,17 +137,19 @@ _PAPER = PPOConfig(
 PRESETS: dict[str, dict[str, PPOConfig]] = {
     "vlm": {
         "paper": _PAPER,
-        # CPU-sized for the bundled model: 4 envs scored in one batch, an update every 128
-        # steps (a few seconds on two cores); larger learning rates than the paper's
-        # because the run is 100x shorter and the value head starts from scratch. At
-        # lr 2e-4 the policy hardly moved (approx KL ~1e-5 per update); 1e-3 gives
-        # ~1e-4..1e-3 and, on FrozenLake at 8k steps, 0.70 vs 0.65 (40 eval episodes).
+        # CPU-sized for the bundled model: 8 envs scored in one batch (the rollout costs
+        # ~25% less per step than with 4: the tiny model is overhead-bound), an update
+        # every 256 steps in 8 minibatches of 32 (the update is compute-bound: bigger
+        # minibatches are not faster); larger learning rates than the paper's because
+        # the run is 100x shorter and the value head starts from scratch. At lr 2e-4 the
+        # policy hardly moved (approx KL ~1e-5 per update); 1e-3 gives ~1e-4..1e-3 and,
+        # on FrozenLake at 8k steps, 0.70 vs 0.65 (40 eval episodes).
         "default": dataclasses.replace(
             _PAPER,
             total_steps=4096,
-            num_envs=4,
+            num_envs=8,
             num_steps=32,
-            num_minibatches=4,
+            num_minibatches=8,
             grad_accum=1,
             lr=1e-3,
             value_lr=5e-4,
