@@ -96,7 +96,8 @@ def test_resume_extends_a_run_like_an_uninterrupted_one(tiny_idefics_dir, tmp_pa
     assert len(lines(tmp_path / "a")) == 3
 
 
-def test_ctrl_c_saves_a_checkpoint_and_says_how_to_resume(tmp_path, default_sigint) -> None:
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_ctrl_c_saves_a_checkpoint_and_says_how_to_resume(tmp_path, default_sigint, sig) -> None:
     out = tmp_path / "run"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(
@@ -112,7 +113,7 @@ def test_ctrl_c_saves_a_checkpoint_and_says_how_to_resume(tmp_path, default_sigi
         if metrics.exists() and metrics.read_text().count("\n") >= 2:
             break
         time.sleep(0.2)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(sig)
     stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 130, stderr
     summary = json.loads(stdout.strip().splitlines()[-1])

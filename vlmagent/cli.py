@@ -957,8 +957,22 @@ def _run_grid(
             progress.advance(overall)
 
 
+def _stop_on_sigterm() -> None:
+    """SIGTERM (``kill``, a cluster scheduler's preemption) stops training like Ctrl-C:
+    the last finished update is checkpointed and the command exits 130."""
+    import signal
+    import threading
+
+    def handler(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, handler)
+
+
 def main() -> None:
     """Console-script entry point."""
+    _stop_on_sigterm()
     app(prog_name="vlmagent")
 
 
