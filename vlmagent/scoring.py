@@ -442,9 +442,11 @@ class ActionScorer:
                     tgt_src.append(o + k - 1 if k > 0 else p - 1)
                     tgt_row.append(b * a_count + a)
                 o += n
-        q, k_ = segment[:, :, None], segment[:, None, :]
+        query, key = segment[:, :, None], segment[:, None, :]
         causal = torch.ones(lmax, lmax, dtype=torch.bool).tril()
-        allowed = causal & (q >= -2) & ((k_ == -2) & (q != -1) | (k_ == q) & (q >= 0))
+        sees_prefix = (key == -2) & (query != -1)
+        same_action = (key == query) & (query >= 0)
+        allowed = causal & (sees_prefix | same_action)  # (B, L, L)
         allowed |= torch.eye(lmax, dtype=torch.bool)  # padding attends to itself (no NaN)
         dtype = self._dtype
         mask4 = torch.zeros(allowed.shape, dtype=dtype).masked_fill(
