@@ -138,7 +138,7 @@ PRESETS: dict[str, dict[str, PPOConfig]] = {
     "vlm": {
         "paper": _PAPER,
         # CPU-sized for the bundled model: 8 envs scored in one batch (the rollout costs
-        # ~25% less per step than with 4: the tiny model is overhead-bound), an update
+        # 15-30% less per state than with 4, measured: the tiny model is overhead-bound), an update
         # every 256 steps in 8 minibatches of 32 (the update is compute-bound: bigger
         # minibatches are not faster); larger learning rates than the paper's because
         # the run is 100x shorter and the value head starts from scratch. At lr 2e-4 the
