@@ -13,6 +13,7 @@ A batched observation is what a vector env returns: ``{"image": uint8 (B, H, W, 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from contextlib import AbstractContextManager
 from pathlib import Path
 from typing import Any
 
@@ -79,6 +80,15 @@ class Agent(nn.Module):
         empty lists.
         """
         return {"policy": [], "value": []}
+
+    def starting_policy(self) -> AbstractContextManager[Any] | None:
+        """A context in which this agent acts as the policy training started from, or
+        ``None`` when it cannot (the caller then compares with another baseline).
+
+        For the VLM agent that is the zero-shot policy: the LoRA adapters start at zero
+        (``B = 0``), so disabling them gives exactly the untrained model, at no cost.
+        """
+        return None
 
     def save_weights(self, directory: Path) -> None:
         """Write the trained weights into ``directory`` (an existing, empty-ish dir)."""

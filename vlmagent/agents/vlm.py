@@ -77,6 +77,9 @@ class VLMConfig:
     """Action prompt; ``{}`` is replaced by each action's name."""
     trust_remote_code: bool = False
     """Allow custom modelling code from the hub (off unless asked)."""
+    detach_value: bool = False
+    """Train the value head on a detached hidden state, so the value loss does not move
+    the LoRA adapters (only the policy loss does)."""
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> VLMConfig:
@@ -212,7 +215,12 @@ class VLMAgent(Agent):
     def policy(self, obs: Obs) -> tuple[torch.Tensor, torch.Tensor]:
         out = self._score(obs)
         # fp32 logits like every other agent (the scores themselves are float64).
-        return out.log_likelihoods.float(), self.value_head(out.value_hidden)
+        hidden = out.value_hidden.detach() if self.cfg.detach_value else out.value_hidden
+        return out.log_likelihoods.float(), self.value_head(hidden)
+
+    def starting_policy(self) -> Any:
+        """The zero-shot policy: the adapters disabled (they start at zero, ``B = 0``)."""
+        return self.peft_model.disable_adapter()
 
     # ------------------------------------------------------------------ training
     def trainable_groups(self) -> dict[str, list[nn.Parameter]]:

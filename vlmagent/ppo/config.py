@@ -46,6 +46,9 @@ class PPOConfig:
     """Weight of the value loss."""
     max_grad_norm: float = 0.5
     """Global gradient-norm clip over all trained parameters."""
+    clip_per_group: bool = False
+    """Clip the gradient norm of each optimizer group ("policy", "value") separately
+    instead of globally, so the value head's gradient cannot shrink the policy's step."""
     target_kl: float | None = None
     """Stop the epochs of an update early once the mean approx KL exceeds this."""
     lr: float = 1e-4

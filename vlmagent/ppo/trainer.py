@@ -304,7 +304,12 @@ def ppo_update(
             if optimizer is not None:
                 # Every rank reaches this once per group, even with no samples.
                 _sync_gradients(params, sum(len(mb) for mb in group), world)
-                grad_norm = torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
+                if config.clip_per_group:
+                    norms = [torch.nn.utils.clip_grad_norm_(g["params"], config.max_grad_norm)
+                             for g in optimizer.param_groups]
+                    grad_norm = torch.linalg.vector_norm(torch.stack(norms))
+                else:
+                    grad_norm = torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
                 grad_norms.append(float(grad_norm))
                 optimizer.step()
         if config.target_kl is not None:

@@ -1,0 +1,161 @@
+"""Does PPO improve the VLM? Train VLM-PPO per env and seed, then compare the final policy
+with the zero-shot policy on the same held-out episodes (paired).
+
+For each env and seed: ``vlmagent train`` (the default preset unless ``--set`` changes it)
+from the bundled model, then the final policy and the zero-shot policy (the same model with
+the adapters disabled) play the same ``--episodes`` evaluation episodes (env seeds and
+sampling noise shared). Printed per env: zero-shot and final mean return, the pooled paired
+improvement with its t and 95% interval, training wall-clock seconds and env steps/s.
+The last line is one JSON object.
+
+    python bench/learning.py                                   # all three envs, 3 seeds
+    python bench/learning.py --env fetch --seeds 1 --total-steps 4096
+    python bench/learning.py --env frozenlake --set update_epochs=2 --set lr=3e-4
+
+``--set NAME=VALUE`` overrides a PPO setting (a ``PPOConfig`` field) or a VLM setting (a
+``VLMConfig`` field); runs are kept under ``--out`` (default: a temporary folder).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import io
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+ENVS = ("frozenlake", "fetch", "gotoredballgrey")
+
+
+def _parse_value(text: str) -> Any:
+    low = text.lower()
+    if low in ("true", "false"):
+        return low == "true"
+    if low in ("none", "null"):
+        return None
+    for cast in (int, float):
+        with contextlib.suppress(ValueError):
+            return cast(text)
+    return text
+
+
+def split_settings(pairs: list[str]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``NAME=VALUE`` pairs -> (PPO overrides, VLM options)."""
+    from vlmagent.agents.vlm import VLMConfig
+    from vlmagent.ppo.config import PPOConfig
+
+    ppo_names = {f.name for f in dataclasses.fields(PPOConfig)}
+    vlm_names = {f.name for f in dataclasses.fields(VLMConfig)}
+    ppo, vlm = {}, {}
+    for pair in pairs:
+        name, sep, value = pair.partition("=")
+        if not sep:
+            sys.exit(f"--set wants NAME=VALUE, got {pair!r}")
+        if name in ppo_names:
+            ppo[name] = _parse_value(value)
+        elif name in vlm_names:
+            vlm[name] = _parse_value(value)
+        else:
+            sys.exit(f"--set {name}: not a PPOConfig or VLMConfig field")
+    return ppo, vlm
+
+
+def run_env(env: str, seeds: list[int], args: argparse.Namespace, ppo: dict[str, Any],
+            vlm: dict[str, Any], out: Path) -> dict[str, Any]:
+    from vlmagent import runs
+    from vlmagent.heldout import final_vs_start
+    from vlmagent.stats import paired_diff
+
+    finals: list[float] = []
+    starts: list[float] = []
+    per_seed = []
+    train_s = 0.0
+    steps = 0
+    for seed in seeds:
+        overrides = {**ppo, "seed": seed}
+        if args.total_steps:
+            overrides["total_steps"] = args.total_steps
+        config = runs.ppo_config("vlm", "default", overrides)
+        run_dir = out / env / f"seed{seed}"
+        t0 = time.perf_counter()
+        with contextlib.redirect_stdout(io.StringIO()):  # BabyAI's "Sampling rejected"
+            runs.start_training("vlm", env, config, run_dir, env_options={},
+                                agent_options=dict(vlm))
+        train_s += time.perf_counter() - t0
+        steps += config.total_steps // config.batch_size * config.batch_size
+        agent, _ = runs.load_for_eval(run_dir / "final")
+        t1 = time.perf_counter()
+        with contextlib.redirect_stdout(io.StringIO()):
+            held = final_vs_start(agent, env, episodes=args.episodes, seed=seed)
+        finals += held.final.returns
+        starts += held.baseline.returns
+        per_seed.append({"seed": seed, "final": held.final.mean_return,
+                         "zeroshot": held.baseline.mean_return,
+                         "diff": held.diff.mean_diff, "t": held.diff.t,
+                         "eval_s": round(time.perf_counter() - t1, 1)})
+        print(f"  {env} seed {seed}: final {held.final.mean_return:.3f} vs zero-shot "
+              f"{held.baseline.mean_return:.3f} ({held.diff.mean_diff:+.3f}, t "
+              f"{held.diff.t:.2f}); train {time.perf_counter() - t0:.0f} s", flush=True)
+    d = paired_diff(finals, starts)
+    return {
+        "env": env,
+        "zeroshot": d.mean_b,
+        "final": d.mean_a,
+        "improvement": d.mean_diff,
+        "stderr": d.stderr,
+        "t": d.t,
+        "ci95": list(d.ci95),
+        "n": d.n,
+        "train_s_per_run": round(train_s / len(seeds), 1),
+        "steps_per_run": steps // len(seeds),
+        "steps_per_s": round(steps / train_s, 1),
+        "seeds": per_seed,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--env", action="append", choices=ENVS, help="env (repeatable)")
+    parser.add_argument("--seeds", default="1,2,3", help="comma-separated training seeds")
+    parser.add_argument("--episodes", type=int, default=100, help="eval episodes per seed")
+    parser.add_argument("--total-steps", type=int, default=0, help="0: the preset's")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
+    parser.add_argument("--out", type=Path, default=None, help="keep runs here")
+    args = parser.parse_args()
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    import torch
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    ppo, vlm = split_settings(args.set)
+    seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    with tempfile.TemporaryDirectory() as tmp:
+        out = args.out or Path(tmp)
+        rows = []
+        for env in args.env or ENVS:
+            row = run_env(env, seeds, args, ppo, vlm, out)
+            rows.append(row)
+            print(f"{env}: zero-shot {row['zeroshot']:.3f} -> final {row['final']:.3f}, "
+                  f"{row['improvement']:+.3f} (t {row['t']:.2f}, 95% CI "
+                  f"[{row['ci95'][0]:+.3f}, {row['ci95'][1]:+.3f}], n {row['n']}); "
+                  f"{row['train_s_per_run']:.0f} s and {row['steps_per_run']} steps per run, "
+                  f"{row['steps_per_s']} steps/s", flush=True)
+    print(json.dumps({
+        "machine": f"{platform.machine()} {os.cpu_count()} cores",
+        "threads": torch.get_num_threads(),
+        "settings": args.set,
+        "episodes": args.episodes,
+        "envs": rows,
+    }))
+
+
+if __name__ == "__main__":
+    main()
