@@ -363,3 +363,57 @@ def test_errors_are_one_line(tmp_path: Path):
     with pytest.raises(VlmAgentError) as err:
         load_runs([tmp_path])
     assert "\n" not in str(err.value)
+
+
+def write_episodes(root: Path, name: str, env: str, agent: str, seed: int, seeds: list[int],
+                   returns: list[float], kind: str = "zeroshot") -> Path:
+    run = root / name
+    run.mkdir(parents=True)
+    result = {"env": env, "agent": agent, "model": None if agent == "random" else "m",
+              "episodes": len(returns), "mean_return": float(np.mean(returns)),
+              "std_return": float(np.std(returns)), "success_rate": 0.5, "mean_length": 3.0,
+              "returns": returns, "seeds": seeds, "seed": seed, "kind": kind}
+    if kind == "eval":
+        result["checkpoint"] = str(run / "final")
+    (run / "result.json").write_text(json.dumps(result))
+    return run
+
+
+def test_findings_are_paired_on_common_episodes_against_hand_computed_values(tmp_path: Path):
+    from vlmagent.compare import findings, findings_markdown
+
+    # seed 1 plays env seeds 10, 11; seed 2 plays 20, 21. The random agent also played
+    # env seed 99, which nobody else did: it is left out of the pairing.
+    write_episodes(tmp_path, "zs1", "fetch", "vlm", 1, [10, 11], [1.0, 0.0])
+    write_episodes(tmp_path, "zs2", "fetch", "vlm", 2, [20, 21], [0.5, 0.5])
+    write_episodes(tmp_path, "rnd1", "fetch", "random", 1, [10, 11, 99], [0.0, 0.0, 1.0])
+    write_episodes(tmp_path, "rnd2", "fetch", "random", 2, [20, 21], [0.5, 0.0])
+    write_episodes(tmp_path, "ppo1", "fetch", "vlm", 1, [10, 11], [1.0, 1.0], kind="eval")
+    write_episodes(tmp_path, "ppo2", "fetch", "vlm", 2, [20, 21], [1.0, 0.5], kind="eval")
+    rows = findings(group_runs(load_runs([tmp_path])))
+    by_claim = {r["claim"].split(":")[0]: r for r in rows}
+    assert set(by_claim) == {"Q2", "Q3"}  # no CNN-PPO: no Q1
+    q2 = by_claim["Q2"]  # zero-shot - random: 1, 0, 0, 0.5
+    assert (q2["a"], q2["b"], q2["n"]) == ("VLM zero-shot", "Random", 4)
+    assert q2["mean_diff"] == pytest.approx(0.375)
+    stderr = np.std([1, 0, 0, 0.5], ddof=1) / 2
+    assert q2["stderr"] == pytest.approx(stderr)
+    assert q2["t"] == pytest.approx(0.375 / stderr)
+    assert q2["ci95"] == pytest.approx([0.375 - 1.96 * stderr, 0.375 + 1.96 * stderr])
+    q3 = by_claim["Q3"]  # PPO eval - zero-shot: 0, 1, 0.5, 0
+    assert (q3["a"], q3["b"]) == ("VLM-PPO (eval)", "VLM zero-shot")
+    assert q3["mean_diff"] == pytest.approx(0.375) and q3["mean_a"] == pytest.approx(0.875)
+    md = findings_markdown(rows)
+    assert md.count("\n") == 4 and "| fetch | Q3: VLM-PPO above zero-shot |" in md
+
+
+def test_compare_writes_findings_next_to_the_figure(tmp_path: Path):
+    runs = tmp_path / "runs"
+    write_episodes(runs, "zs", "fetch", "vlm", 1, [10, 11], [1.0, 0.0])
+    write_episodes(runs, "rnd", "fetch", "random", 1, [10, 11], [0.0, 0.0])
+    out = compare([runs], tmp_path / "fig" / "fig2.png")
+    assert len(out["findings"]) == 1 and out["findings"][0]["mean_diff"] == pytest.approx(0.5)
+    saved = json.loads((tmp_path / "fig" / "findings.json").read_text())
+    assert saved == out["findings"]
+    assert "Q2: zero-shot above random" in (tmp_path / "fig" / "findings.md").read_text()
+    json.dumps(out, allow_nan=False)  # JSON-safe

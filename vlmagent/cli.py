@@ -539,6 +539,11 @@ def train(
     eval_episodes: Annotated[
         int | None, _opt("Episodes per periodic evaluation.", "--eval-episodes")
     ] = None,
+    final_eval_episodes: Annotated[
+        int | None,
+        _opt("Held-out episodes comparing the final policy with the starting one (0: skip).",
+             "--final-eval-episodes"),
+    ] = None,
     checkpoint_every: Annotated[
         int | None,
         _opt("Save checkpoints/step-N/ every N steps (0: final only).", "--checkpoint-every"),
@@ -609,6 +614,7 @@ def train(
         norm_adv=norm_adv,
         eval_every=eval_every,
         eval_episodes=eval_episodes,
+        final_eval_episodes=final_eval_episodes,
         checkpoint_every=checkpoint_every,
     )
     config = runs.ppo_config(agent, preset, overrides)
@@ -724,6 +730,7 @@ def _finish_training(result: Any, json_: bool) -> None:
                     "out_dir": str(result.out_dir),
                     "checkpoint": str(result.checkpoint),
                     "last_metrics": result.last_metrics,
+                    "heldout": result.heldout,
                 }
             )
         )
@@ -896,7 +903,13 @@ def compare(
     console = _console()
     for table in cmp.render_tables(result["table"]):
         console.print(table)
+    if result["findings"]:
+        console.print(cmp.render_findings(result["findings"]))
     console.print(f"figure: {result['png']}", highlight=False)
+    if result["findings"]:
+        folder = Path(result["png"]).parent
+        console.print(f"findings: {folder / 'findings.md'}, {folder / 'findings.json'}",
+                      highlight=False)
 
 
 def _run_grid(

@@ -457,6 +457,97 @@ def label_colours(labels: Sequence[str]) -> dict[str, str]:
     return colours
 
 
+# ---------------------------------------------------------------- findings
+
+#: The paper's three findings: (claim, label of a, label of b), each "a beats b".
+CLAIMS = (
+    ("Q1: VLM-PPO above CNN-PPO", "VLM-PPO (eval)", "CNN-PPO (eval)"),
+    ("Q2: zero-shot above random", "VLM zero-shot", "Random"),
+    ("Q3: VLM-PPO above zero-shot", "VLM-PPO (eval)", "VLM zero-shot"),
+)
+
+
+def _episode_returns(group: Group) -> dict[int, float]:
+    """Env seed -> return over every result of a level group (a seed played twice: mean)."""
+    played: dict[int, list[float]] = {}
+    for run in group.runs:
+        result = run.result or {}
+        seeds, returns = result.get("seeds"), result.get("returns")
+        if not isinstance(seeds, list) or not isinstance(returns, list):
+            continue
+        for s, r in zip(seeds, returns, strict=False):
+            played.setdefault(int(s), []).append(_number(r))
+    return {s: float(np.mean(v)) for s, v in played.items()}
+
+
+def findings(groups: Sequence[Group]) -> list[dict[str, Any]]:
+    """The paper's findings per env, each a paired difference on like-for-like episodes.
+
+    For each env and claim whose two labels both have results with per-episode returns, the
+    episodes both played (same env seeds, so the same evaluation episodes) are paired:
+    ``mean_diff`` = mean of (a - b), ``stderr``, ``t``, ``ci95`` and ``n`` as in
+    :mod:`vlmagent.stats`. Labels split by model (``label [model]``) are compared pairwise.
+    Claims without both sides, or with no common episode, are left out.
+    """
+    from vlmagent.stats import pair_by_seed, paired_diff
+
+    levels = [g for g in groups if not g.is_curve]
+    rows = []
+    envs = sorted({g.env for g in levels})
+    for env in envs:
+        here = [g for g in levels if g.env == env]
+        for claim, a_base, b_base in CLAIMS:
+            for a in (g for g in here if g.label.split(" [", 1)[0] == a_base):
+                for b in (g for g in here if g.label.split(" [", 1)[0] == b_base):
+                    xa, xb = pair_by_seed(_episode_returns(a), _episode_returns(b))
+                    if not xa:
+                        continue
+                    d = paired_diff(xa, xb)
+                    rows.append({
+                        "env": env, "claim": claim, "a": a.label, "b": b.label,
+                        "mean_a": d.mean_a, "mean_b": d.mean_b, "mean_diff": d.mean_diff,
+                        "stderr": d.stderr, "t": d.t, "ci95": list(d.ci95), "n": d.n,
+                    })
+    return rows
+
+
+def _fmt_t(t: float) -> str:
+    if math.isnan(t):
+        return "n/a"
+    return ("+inf" if t > 0 else "-inf") if math.isinf(t) else f"{t:.1f}"
+
+
+def findings_markdown(rows: Sequence[dict[str, Any]]) -> str:
+    """The findings as a Markdown table (what the README's findings table is)."""
+    lines = [
+        "| env | finding | a | b | mean a | mean b | a - b | stderr | t | 95% CI | n |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lo, hi = r["ci95"]
+        lines.append(
+            f"| {r['env']} | {r['claim']} | {r['a']} | {r['b']} | {r['mean_a']:.3f} | "
+            f"{r['mean_b']:.3f} | {r['mean_diff']:+.3f} | {r['stderr']:.3f} | {_fmt_t(r['t'])} | "
+            f"[{lo:+.3f}, {hi:+.3f}] | {r['n']} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def render_findings(rows: Sequence[dict[str, Any]]) -> Table:
+    """The findings as one rich table."""
+    from rich.table import Table
+
+    table = Table(title="findings (paired on the same evaluation episodes)", title_justify="left")
+    for col in ("env", "finding", "a - b", "t", "95% CI", "n"):
+        table.add_column(col, justify="right" if col in ("a - b", "t", "n") else "left")
+    for r in rows:
+        lo, hi = r["ci95"]
+        table.add_row(r["env"], f"{r['claim']} ({r['mean_a']:.3f} vs {r['mean_b']:.3f})",
+                      f"{r['mean_diff']:+.3f}", _fmt_t(r["t"]), f"[{lo:+.3f}, {hi:+.3f}]",
+                      str(r["n"]))
+    return table
+
+
 # ---------------------------------------------------------------- table
 
 
@@ -585,14 +676,22 @@ def compare(paths: Sequence[Path | str], out_png: Path | str | None = None, *, s
             final_window: int = 5, source: str = "metrics") -> dict[str, Any]:
     """Load, group, tabulate and (if ``out_png``) plot; returns a JSON-able dict.
 
-    ``{"settings": {...}, "png": str|None, "table": [rows], "envs": {env: {label: {"row",
-    "runs", "curve": {"steps", "mean", "std"}|None, "level": {"mean", "std"}|None}}}}``.
+    ``{"settings": {...}, "png": str|None, "table": [rows], "findings": [rows],
+    "envs": {env: {label: {"row", "runs", "curve": {"steps", "mean", "std"}|None,
+    "level": {"mean", "std"}|None}}}}``.
     ``table`` rows feed ``render_tables``. An orchestrator passes the run dirs it made.
     """
     groups = group_runs(load_runs(paths), smooth=smooth, final_window=final_window,
                         source=source)
     rows = summary_table(groups)
+    found = _clean_floats(findings(groups))
     png = str(plot(groups, out_png)) if out_png is not None else None
+    if out_png is not None:
+        from vlmagent.fileio import write_json_atomic, write_text_atomic
+
+        folder = Path(out_png).parent
+        write_json_atomic(folder / "findings.json", found)
+        write_text_atomic(folder / "findings.md", findings_markdown(findings(groups)))
     envs: dict[str, dict[str, Any]] = {}
     for group, row in zip(groups, rows, strict=True):
         entry: dict[str, Any] = {
@@ -612,5 +711,17 @@ def compare(paths: Sequence[Path | str], out_png: Path | str | None = None, *, s
         "settings": {"smooth": smooth, "final_window": final_window, "source": source},
         "png": png,
         "table": rows,
+        "findings": found,
         "envs": envs,
     }
+
+
+def _clean_floats(value: Any) -> Any:
+    """JSON-safe copy: non-finite floats become None."""
+    if isinstance(value, dict):
+        return {k: _clean_floats(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_clean_floats(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value

@@ -72,6 +72,10 @@ class PPOConfig:
     from it, disjoint from the training seeds."""
     eval_greedy: bool = False
     """Evaluate with the most likely action instead of sampling."""
+    final_eval_episodes: int = 20
+    """Held-out episodes on which the final policy is compared with the policy training
+    started from (zero-shot for the VLM, random for the CNN) at the end of the run, the
+    same episodes for both (0: skip). Written to ``heldout.json``."""
     checkpoint_every: int = 0
     """Save ``checkpoints/step-N/`` every this many steps (0: only the final one)."""
 
@@ -87,7 +91,7 @@ class PPOConfig:
         for name in positive:
             if int(getattr(self, name)) < 1:
                 raise VlmAgentError(f"{name} must be at least 1, not {getattr(self, name)}")
-        for name in ("eval_every", "checkpoint_every", "eval_episodes"):
+        for name in ("eval_every", "checkpoint_every", "eval_episodes", "final_eval_episodes"):
             if int(getattr(self, name)) < 0:
                 raise VlmAgentError(f"{name} must not be negative, not {getattr(self, name)}")
         if self.eval_every > 0 and self.eval_episodes < 1:

@@ -101,6 +101,9 @@ class TrainResult:
     checkpoint: Path
     """``final/`` when completed, the ``checkpoints/step-N/`` written on interrupt."""
     last_metrics: dict[str, Any] | None = None
+    heldout: dict[str, Any] | None = None
+    """The final policy against the starting policy on held-out episodes
+    (:meth:`vlmagent.heldout.HeldOut.to_dict`; also ``heldout.json``), when evaluated."""
 
     @property
     def interrupted(self) -> bool:
@@ -113,7 +116,10 @@ class TrainResult:
                 f"interrupted at step {self.global_step}; "
                 f"resume with vlmagent train --resume {self.out_dir}"
             )
-        return f"trained {self.global_step} steps; final checkpoint in {self.checkpoint}"
+        done = f"trained {self.global_step} steps; final checkpoint in {self.checkpoint}"
+        if self.heldout is not None:
+            done += "\n" + self.heldout["summary"]
+        return done
 
 
 def seed_everything(seed: int) -> None:
@@ -369,6 +375,21 @@ def _group_lr(optimizer: torch.optim.Optimizer | None, name: str, default: float
 
 def _crossed(step: int, prev: int, every: int) -> bool:
     return every > 0 and step // every > prev // every
+
+
+def _final_vs_start(agent: Agent, env_name: str, config: PPOConfig,
+                    env_options: dict[str, Any], out_dir: Path) -> dict[str, Any]:
+    """Compare the final policy with the starting one on held-out episodes (heldout.json)."""
+    from vlmagent.heldout import final_vs_start
+
+    held = final_vs_start(agent, env_name, episodes=config.final_eval_episodes,
+                          seed=config.eval_seed, greedy=config.eval_greedy,
+                          env_options=env_options)
+    agent.train()
+    row = _clean({"eval_seed": config.eval_seed, "greedy": config.eval_greedy,
+                  **held.to_dict()})
+    write_text_atomic(out_dir / "heldout.json", json.dumps(row, indent=2) + "\n")
+    return row
 
 
 def train(
@@ -697,10 +718,13 @@ def train_loop(
 
         rank_states = _gather([boundary["rank"]], world)
         final = out_dir / "final"
+        heldout = None
         if is_main:
             save(final, boundary, rank_states)
+            if config.final_eval_episodes > 0:
+                heldout = _final_vs_start(agent, env_name, config, env_options, out_dir)
         acc.wait_for_everyone()
-        return TrainResult("completed", global_step, out_dir, final, last_metrics)
+        return TrainResult("completed", global_step, out_dir, final, last_metrics, heldout)
     except KeyboardInterrupt:
         # Roll back to the last finished update, whatever was half done.
         with torch.no_grad():
