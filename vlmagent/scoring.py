@@ -55,6 +55,9 @@ from vlmagent.prompts import Prompt, PromptBuilder
 
 SCORING_MODES = ("prefix", "full")
 ACTION_NORMS = ("sum", "token", "word")
+#: What the value head reads: the value token's hidden state, the mean over the state
+#: prompt's tokens (start to value token), or both side by side.
+VALUE_INPUTS = ("last", "mean", "last+mean")
 _TEXT_KEYS = ("input_ids", "attention_mask", "token_type_ids", "offset_mapping")
 
 
@@ -94,6 +97,11 @@ class EncodedStates:
             [self.n_words[b]], images,
             None if self.image_masks is None else [self.image_masks[b]],
         )
+
+
+def value_input_size(hidden_size: int, value_input: str) -> int:
+    """Width of the value head's input for a model of this hidden size."""
+    return hidden_size * (2 if value_input == "last+mean" else 1)
 
 
 @dataclass
@@ -162,7 +170,12 @@ class ActionScorer:
         *,
         mode: str = "prefix",
         action_norm: str = "sum",
+        value_input: str = "last",
     ) -> None:
+        if value_input not in VALUE_INPUTS:
+            raise VlmAgentError(
+                f"unknown value input {value_input!r}; choose {', '.join(VALUE_INPUTS)}"
+            )
         if mode not in SCORING_MODES:
             raise VlmAgentError(f"unknown scoring {mode!r}; choose {', '.join(SCORING_MODES)}")
         if action_norm not in ACTION_NORMS:
@@ -176,6 +189,7 @@ class ActionScorer:
         self.prompts = prompts
         self.mode = mode
         self.action_norm = action_norm
+        self.value_input = value_input
 
     # ----------------------------------------------------------------- model parts
     @property
@@ -196,6 +210,11 @@ class ActionScorer:
         cfg = self.hf_model.config
         text_cfg = getattr(cfg, "text_config", None) or cfg
         return int(text_cfg.hidden_size)
+
+    @property
+    def value_size(self) -> int:
+        """Width of the value head's input (see ``VALUE_INPUTS``)."""
+        return value_input_size(self.hidden_size, self.value_input)
 
     @property
     def _dtype(self) -> torch.dtype:
@@ -349,6 +368,19 @@ class ActionScorer:
             lp_sum = lp_sum / torch.tensor(enc.n_words, device=lp_sum.device)
         return ScoreOutput(lp_sum, value_h.float(), n_tok)
 
+    def _value_features(self, hidden: torch.Tensor, value_pos: Sequence[int]) -> torch.Tensor:
+        """The value head's input from the hidden states (B, L, H) of rows whose state
+        prompt spans positions 0..value_pos[b] (every row starts with it)."""
+        dev = hidden.device
+        vpos = torch.tensor(list(value_pos), device=dev)
+        last = hidden[torch.arange(hidden.shape[0], device=dev), vpos]  # (B, H)
+        if self.value_input == "last":
+            return last
+        upto = torch.arange(hidden.shape[1], device=dev)[None, :] <= vpos[:, None]  # (B, L)
+        w = upto.to(hidden.dtype)
+        mean = (hidden * w[:, :, None]).sum(1) / w.sum(1, keepdim=True)  # (B, H)
+        return mean if self.value_input == "mean" else torch.cat([last, mean], -1)
+
     def _token_logprobs(self, hidden: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
         """log P(target | hidden) for N rows: lm_head on only these rows. (N,)
 
@@ -384,7 +416,7 @@ class ActionScorer:
                 s, e = enc.act_start[b][a], enc.act_end[b][a]
                 row.append(self._token_logprobs(hidden[s - 1:e - 1], ids[0, s:e]).sum())
                 if a == 0:
-                    values.append(hidden[enc.value_pos[b]])
+                    values.append(self._value_features(hidden[None], [enc.value_pos[b]])[0])
             rows.append(torch.stack(row))
         return self._finish(torch.stack(rows), enc, torch.stack(values))
 
@@ -454,8 +486,7 @@ class ActionScorer:
 
         extra = self._prefix_extras(enc, rows, plen, lmax)
         hidden = self._run(ids.to(dev), mask4.to(dev), pos.to(dev), extra).last_hidden_state
-        value_h = hidden[torch.arange(b_count, device=dev),
-                         torch.tensor(enc.value_pos, device=dev)]  # (B, H)
+        value_h = self._value_features(hidden, enc.value_pos)  # (B, H) or (B, 2H)
         tb = torch.tensor(tgt_b, device=dev)
         lp = self._token_logprobs(hidden[tb, torch.tensor(tgt_src, device=dev)],
                                   ids.to(dev)[tb, torch.tensor(tgt_p, device=dev)])  # (N,)

@@ -77,6 +77,10 @@ class VLMConfig:
     """Action prompt; ``{}`` is replaced by each action's name."""
     trust_remote_code: bool = False
     """Allow custom modelling code from the hub (off unless asked)."""
+    value_input: str = "last"
+    """What the value head reads from the prefix pass: ``last`` (the hidden state of the
+    state prompt's last token), ``mean`` (mean over the state prompt's tokens) or
+    ``last+mean`` (both, concatenated)."""
     detach_value: bool = False
     """Train the value head on a detached hidden state, so the value loss does not move
     the LoRA adapters (only the policy loss does)."""
@@ -133,12 +137,12 @@ class VLMAgent(Agent):
         )
         self.scorer = ActionScorer(
             self.peft_model, loaded.processor, loaded.family, self.prompts,
-            mode=cfg.scoring, action_norm=cfg.action_norm,
+            mode=cfg.scoring, action_norm=cfg.action_norm, value_input=cfg.value_input,
         )
         # The value head's init does not depend on what ran before in the process.
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
-            self.value_head = ValueHead(self.scorer.hidden_size)
+            self.value_head = ValueHead(self.scorer.value_size)
         self.value_head.to(loaded.device)
         self.peft_model.eval()
         self._encodings: OrderedDict[bytes, EncodedStates] = OrderedDict()
@@ -305,8 +309,10 @@ def dry_run_report(cfg: VLMConfig, num_actions: int) -> dict[str, Any]:
                                 dropout=cfg.lora_dropout, targets=cfg.lora_targets)
         lora = count_lora_parameters(peft_model)
     text_cfg = config.get_text_config() if hasattr(config, "get_text_config") else config
+    from vlmagent.scoring import value_input_size
+
     hidden = int(text_cfg.hidden_size)
-    value = value_head_parameters(hidden)
+    value = value_head_parameters(value_input_size(hidden, cfg.value_input))
     return {
         "family": family.name,
         "model": source,

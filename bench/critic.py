@@ -1,0 +1,119 @@
+"""How much of the return can the value head's input carry? A check of the critic's features.
+
+Plays the zero-shot policy of the bundled model (or ``--model``) for ``--envs`` x
+``--steps`` steps, computes each state's Monte Carlo discounted return (states of episodes
+that finished inside the rollout only), and fits a ridge regression from each candidate
+value input (``VLMConfig.value_input``: ``last``, ``mean``, ``last+mean``) to the return.
+Fitted on the episodes of the first half of the envs, scored (R^2) on the other half, so
+no episode is on both sides. A feature that explains little of the return variance cannot
+give the value head, and so the advantages, much to work with.
+
+    python bench/critic.py --env fetch
+    python bench/critic.py --env frozenlake --envs 8 --steps 128
+
+The last line is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+import os
+import platform
+
+import numpy as np
+
+VALUE_INPUTS = ("last", "mean", "last+mean")
+
+
+def mc_returns(rewards: np.ndarray, done: np.ndarray, valid: np.ndarray, gamma: float
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """(T, N) discounted returns and the mask of states whose episode ended in the rollout."""
+    t_len, n = rewards.shape
+    ret = np.zeros((t_len, n))
+    known = np.zeros((t_len, n), dtype=bool)
+    for i in range(n):
+        g, complete = 0.0, False
+        for t in reversed(range(t_len)):
+            if not valid[t, i]:
+                g, complete = 0.0, False
+                continue
+            if done[t, i]:
+                g, complete = 0.0, True
+            g = rewards[t, i] + gamma * g
+            ret[t, i], known[t, i] = g, complete
+    return ret, known
+
+
+def ridge_r2(x_tr: np.ndarray, y_tr: np.ndarray, x_te: np.ndarray, y_te: np.ndarray) -> float:
+    """Held-out R^2 of the best ridge penalty (chosen on a split of the training part)."""
+    mu, sd = x_tr.mean(0), x_tr.std(0) + 1e-6
+    a, b = (x_tr - mu) / sd, (x_te - mu) / sd
+
+    def fit(x: np.ndarray, y: np.ndarray, lam: float) -> tuple[np.ndarray, float]:
+        ym = y.mean()
+        w = np.linalg.solve(x.T @ x + lam * np.eye(x.shape[1]), x.T @ (y - ym))
+        return w, ym
+
+    def r2(x: np.ndarray, y: np.ndarray, w: np.ndarray, ym: float) -> float:
+        return 1.0 - float(((x @ w + ym - y) ** 2).mean() / max(y.var(), 1e-12))
+
+    cut = len(a) * 3 // 4
+    lams = [10.0 ** k for k in range(-2, 5)]
+    best = max(lams, key=lambda lam: r2(a[cut:], y_tr[cut:], *fit(a[:cut], y_tr[:cut], lam)))
+    return r2(b, y_te, *fit(a, y_tr, best))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--env", default="fetch")
+    parser.add_argument("--model", default="tiny")
+    parser.add_argument("--envs", type=int, default=8)
+    parser.add_argument("--steps", type=int, default=128)
+    parser.add_argument("--gamma", type=float, default=0.99)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    import torch
+
+    from vlmagent.agents import make_agent
+    from vlmagent.envs import make_vec_env
+    from vlmagent.ppo.rollout import EnvRunner, collect_rollout
+    from vlmagent.ppo.trainer import seed_everything
+
+    seed_everything(args.seed)
+    agent = make_agent("vlm", env=args.env, model=args.model)
+    seeds = [1000 + args.seed * 100 + i for i in range(args.envs)]
+    with contextlib.redirect_stdout(io.StringIO()):
+        runner = EnvRunner(make_vec_env(args.env, args.envs), seeds)
+        rollout = collect_rollout(agent, runner, args.steps)
+    done = (rollout.terminated | rollout.truncated).numpy()
+    ret, known = mc_returns(rollout.rewards.numpy(), done, rollout.valid.numpy(), args.gamma)
+    t_idx, n_idx = np.nonzero(known)
+    flat = t_idx * args.envs + n_idx
+    obs = rollout.flat_obs(flat)
+    y = ret[t_idx, n_idx]
+    train = n_idx < args.envs // 2
+    out = {"env": args.env, "states": int(len(y)), "episodes": len(rollout.episodes),
+           "return_std": float(y.std()), "machine": f"{platform.machine()} {os.cpu_count()} cores"}
+    with torch.no_grad():
+        for name in VALUE_INPUTS:
+            agent.scorer.value_input = name
+            feats = []
+            for i in range(0, len(y), 32):
+                batch = {k: (v[i:i + 32] if isinstance(v, np.ndarray) else v[i:i + 32])
+                         for k, v in obs.items()}
+                feats.append(agent.scorer.score_encoded(
+                    agent._encode(batch["image"], list(batch["text"]))).value_hidden.numpy())
+            x = np.concatenate(feats).astype(np.float64)
+            r2 = ridge_r2(x[train], y[train], x[~train], y[~train])
+            out[f"r2_{name}"] = round(r2, 3)
+            print(f"{args.env}: value input {name:9s} held-out R^2 {r2:+.3f} "
+                  f"({len(y)} states, {len(rollout.episodes)} episodes)", flush=True)
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()

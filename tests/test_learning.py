@@ -1,0 +1,116 @@
+"""Learning signals of the VLM agent, checked in isolation: the PPO update moves
+probability toward the rewarded action of a one-state bandit; the log-probabilities the
+update sees equal the rollout's (no stale or batch-dependent scores); the value head fits
+a known return function."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from vlmagent.agents import make_agent
+from vlmagent.envs import make_vec_env
+from vlmagent.ppo.config import preset
+from vlmagent.ppo.gae import compute_gae
+from vlmagent.ppo.rollout import EnvRunner, Rollout, collect_rollout
+from vlmagent.ppo.trainer import ppo_update, seed_everything
+
+ENV = "MiniGrid-Empty-5x5-v0"
+OPTIONS = {"image_size": 32}
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread_here(one_torch_thread):
+    """One torch thread for this module."""
+
+
+def vlm(model_dir, **kw):
+    seed_everything(0)
+    return make_agent("vlm", env=ENV, env_options=OPTIONS, model=str(model_dir), lora_r=4, **kw)
+
+
+def bandit_rollout(agent, obs, target: int, steps: int) -> Rollout:
+    """``steps`` one-step episodes from the same state per env: reward 1 for ``target``."""
+    n = len(obs["text"])
+    actions, logprobs, values = [], [], []
+    for _ in range(steps):
+        a, lp, v = agent.act(obs)
+        actions.append(a)
+        logprobs.append(lp)
+        values.append(v)
+    actions_t = torch.stack(actions)  # (T, N)
+    done = torch.ones(steps, n, dtype=torch.bool)
+    return Rollout(
+        obs={"image": np.stack([obs["image"]] * steps), "text": [list(obs["text"])] * steps},
+        actions=actions_t, logprobs=torch.stack(logprobs), values=torch.stack(values),
+        rewards=(actions_t == target).float(), terminated=done,
+        truncated=torch.zeros_like(done), valid=torch.ones_like(done),
+        next_value=torch.zeros(n),
+    )
+
+
+def optimizer_for(agent, config):
+    groups = agent.trainable_groups()
+    param_groups = [{"params": groups["policy"], "lr": config.lr, "name": "policy"},
+                    {"params": groups["value"], "lr": config.value_lr, "name": "value"}]
+    params = groups["policy"] + groups["value"]
+    return torch.optim.Adam(param_groups, eps=config.adam_eps), params
+
+
+def test_ppo_moves_probability_to_the_rewarded_action_of_a_bandit(tiny_idefics_dir):
+    agent = vlm(tiny_idefics_dir)
+    envs = make_vec_env(ENV, 2, **OPTIONS)
+    obs, _ = envs.reset(seed=[0, 1])
+    before = agent.action_probs(obs)
+    target = int(before.mean(0).argmin())  # the least likely action at the start
+    config = replace(preset("default", "vlm"), num_minibatches=2, update_epochs=2, lr=3e-3)
+    optimizer, params = optimizer_for(agent, config)
+    rng = np.random.default_rng(0)
+    for _ in range(6):
+        rollout = bandit_rollout(agent, obs, target, steps=16)
+        adv, ret = compute_gae(rollout.rewards, rollout.values, rollout.terminated,
+                               rollout.truncated, rollout.next_value, valid=rollout.valid,
+                               gamma=config.gamma, lam=config.gae_lambda)
+        ppo_update(agent, optimizer, params, rollout, adv, ret, config, rng)
+    after = agent.action_probs(obs)
+    assert (after[:, target] > before[:, target] + 0.3).all(), (before, after)
+
+
+def test_update_time_log_probs_equal_rollout_time_log_probs(tiny_idefics_dir):
+    """The first minibatch of an update must see ratio 1: the same scores for the same
+    (state, action), whatever the minibatch's composition and padding."""
+    agent = vlm(tiny_idefics_dir)
+    runner = EnvRunner(make_vec_env(ENV, 3, **OPTIONS), [5, 6, 7])
+    rollout = collect_rollout(agent, runner, 6)
+    flat_lp = rollout.logprobs.reshape(-1)
+    flat_v = rollout.values.reshape(-1)
+    for inds in (np.array([0, 17, 4, 9]), np.arange(18)[::-1].copy(), np.array([11])):
+        with torch.no_grad():
+            lp, _, v = agent.evaluate_actions(rollout.flat_obs(inds),
+                                              rollout.actions.reshape(-1)[inds])
+        assert torch.allclose(lp, flat_lp[inds], atol=1e-5)
+        assert torch.allclose(v, flat_v[inds], atol=1e-5)
+
+
+@pytest.mark.parametrize("detach_value", [False, True])
+def test_value_head_fits_a_known_return_function(tiny_idefics_dir, detach_value):
+    lake = {"image_size": 32, "size": 4}
+    seed_everything(0)
+    agent = make_agent("vlm", env="frozenlake", env_options=lake, model=str(tiny_idefics_dir),
+                       lora_r=4, detach_value=detach_value)
+    envs = make_vec_env("frozenlake", 8, **lake)
+    obs, _ = envs.reset(seed=list(range(100, 108)))
+    # Eight different maps (new traps every reset), each with its own return.
+    assert len({o.tobytes() for o in obs["image"]}) == 8
+    target = torch.tensor([1.0, 0.2, 0.6, 0.0, 0.9, 0.4, 0.1, 0.7])
+    opt = torch.optim.Adam(agent.trainable_groups()["value"], lr=3e-3)
+    for _ in range(150):
+        opt.zero_grad()
+        _, value = agent.policy(obs)
+        loss = ((value - target) ** 2).mean()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        _, value = agent.policy(obs)
+    assert float(((value - target) ** 2).mean()) < 0.01
