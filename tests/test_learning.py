@@ -93,24 +93,57 @@ def test_update_time_log_probs_equal_rollout_time_log_probs(tiny_idefics_dir):
         assert torch.allclose(v, flat_v[inds], atol=1e-5)
 
 
-@pytest.mark.parametrize("detach_value", [False, True])
-def test_value_head_fits_a_known_return_function(tiny_idefics_dir, detach_value):
-    lake = {"image_size": 32, "size": 4}
+@pytest.mark.parametrize("value_input", ["last", "mean", "last+mean"])
+def test_value_head_fits_a_known_return_function(value_input):
+    """Through the whole agent (scoring -> value features -> head), the value head fits a
+    return that is a function of the state. Two states can have almost the same features
+    (0.09 apart where others are 3-7), so the return is made a function of the features:
+    a squashed random projection, the kind of function the head must be able to learn."""
     seed_everything(0)
-    agent = make_agent("vlm", env="frozenlake", env_options=lake, model=str(tiny_idefics_dir),
-                       lora_r=4, detach_value=detach_value)
-    envs = make_vec_env("frozenlake", 8, **lake)
-    obs, _ = envs.reset(seed=list(range(100, 108)))
-    # Eight different maps (new traps every reset), each with its own return.
-    assert len({o.tobytes() for o in obs["image"]}) == 8
-    target = torch.tensor([1.0, 0.2, 0.6, 0.0, 0.9, 0.4, 0.1, 0.7])
-    opt = torch.optim.Adam(agent.trainable_groups()["value"], lr=3e-3)
-    for _ in range(150):
+    agent = make_agent("vlm", env="frozenlake", lora_r=4, value_input=value_input)
+    envs = make_vec_env("frozenlake", 1)
+    seen: dict[str, np.ndarray] = {}
+    obs1, _ = envs.reset(seed=100)
+    rng = np.random.default_rng(0)
+    while len(seen) < 12:  # twelve states with different descriptions
+        seen.setdefault(obs1["text"][0], obs1["image"][0])
+        obs1, *_ = envs.step(rng.integers(4, size=1))
+    obs = {"image": np.stack(list(seen.values())), "text": list(seen)}
+    with torch.no_grad():
+        h = agent.scorer.score_encoded(agent._encode(obs["image"], obs["text"])).value_hidden
+    z = (h - h.mean(0)) / (h.std(0) + 1e-6)
+    target = torch.sigmoid(z @ torch.randn(h.shape[1], generator=torch.Generator().manual_seed(0))
+                           / h.shape[1] ** 0.5)
+    opt = torch.optim.Adam(agent.trainable_groups()["value"], lr=1e-3)
+    for _ in range(300):
         opt.zero_grad()
         _, value = agent.policy(obs)
-        loss = ((value - target) ** 2).mean()
-        loss.backward()
+        ((value - target) ** 2).mean().backward()
         opt.step()
     with torch.no_grad():
         _, value = agent.policy(obs)
-    assert float(((value - target) ** 2).mean()) < 0.01
+    assert float(((value - target) ** 2).mean()) < 0.1 * float(target.var(unbiased=False))
+
+
+@pytest.mark.parametrize("bootstrap", [False, True], ids=["timeout-ends", "bootstrap"])
+def test_a_timeout_ends_the_return_unless_bootstrapping(bootstrap):
+    """One env, three steps; the second is cut by the time limit. Values 0.5 everywhere,
+    no reward. By default the timeout is worth 0 (the task failed); with
+    bootstrap_truncation it is worth gamma * V(final observation)."""
+    from vlmagent.ppo.trainer import rollout_advantages
+
+    config = replace(preset("default", "vlm"), gamma=0.9, gae_lambda=1.0,
+                     bootstrap_truncation=bootstrap)
+    t, n = 3, 1
+    rollout = Rollout(
+        obs={}, actions=torch.zeros(t, n, dtype=torch.long), logprobs=torch.zeros(t, n),
+        values=torch.full((t, n), 0.5), rewards=torch.zeros(t, n),
+        terminated=torch.zeros(t, n, dtype=torch.bool),
+        truncated=torch.tensor([[False], [True], [False]]),
+        valid=torch.tensor([[True], [True], [False]]), next_value=torch.tensor([0.5]),
+    )
+    adv, ret = rollout_advantages(rollout, config)
+    tail = 0.9 * 0.5 if bootstrap else 0.0  # return of step 1 (the timeout)
+    assert ret[1, 0] == pytest.approx(tail)
+    assert ret[0, 0] == pytest.approx(0.9 * tail)
+    assert adv[2, 0] == 0  # the autoreset step

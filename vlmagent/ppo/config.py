@@ -29,6 +29,12 @@ class PPOConfig:
     """Discount factor."""
     gae_lambda: float = 0.95
     """GAE lambda."""
+    bootstrap_truncation: bool = False
+    """Bootstrap a time-limit truncation from the value of the final observation (SB3)
+    instead of ending the return there (CleanRL). Off: in these tasks the time limit is
+    part of the task (a timeout fails the episode, the reward shrinks with time) and the
+    observation does not show the time left, so a bootstrapped timeout looks as good as
+    an average state and PPO learns to wander until the limit."""
     clip_coef: float = 0.2
     """Surrogate clipping range (also the value clipping range)."""
     clip_vloss: bool = True

@@ -5,8 +5,10 @@ Read :func:`train_loop` top to bottom like CleanRL's ``ppo.py``: rollout, GAE, e
 minibatches, metrics, evaluation, checkpoints. Deviations from vanilla PPO (and from
 CleanRL):
 
-1. **Truncation is bootstrapped** from the value of the final observation (SB3 style),
-   termination is not; see :mod:`vlmagent.ppo.gae`.
+1. **Truncation** (a time limit) ends the return like termination by default
+   (CleanRL), because here the time limit is part of the task; with
+   ``bootstrap_truncation`` it is bootstrapped from the value of the final observation
+   (SB3); see :mod:`vlmagent.ppo.gae`.
 2. **Autoreset steps are dropped.** Gymnasium 1.x vector envs reset on the step after a
    done; that step (action ignored, reward 0) is not a transition and is excluded from
    every loss, from advantage normalization and from explained variance. Minibatches
@@ -210,6 +212,17 @@ def _to_cpu(obj: Any) -> Any:
 
 
 # --------------------------------------------------------------------------- update
+
+
+def rollout_advantages(rollout: Rollout, config: PPOConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """GAE advantages and returns (T, N) of a rollout; a timeout ends the return unless
+    ``config.bootstrap_truncation`` (deviation 1)."""
+    ends = rollout.terminated
+    if not config.bootstrap_truncation:
+        ends = rollout.terminated | rollout.truncated
+    return compute_gae(rollout.rewards, rollout.values, ends, rollout.truncated,
+                       rollout.next_value, valid=rollout.valid, gamma=config.gamma,
+                       lam=config.gae_lambda)
 
 
 def _flatten(x: torch.Tensor) -> torch.Tensor:
@@ -636,16 +649,7 @@ def train_loop(
             global_step += steps_per_update
 
             # ---- advantages
-            advantages, returns = compute_gae(
-                rollout.rewards,
-                rollout.values,
-                rollout.terminated,
-                rollout.truncated,
-                rollout.next_value,
-                valid=rollout.valid,
-                gamma=config.gamma,
-                lam=config.gae_lambda,
-            )
+            advantages, returns = rollout_advantages(rollout, config)
 
             # ---- PPO update
             lr_now = _group_lr(optimizer, "policy", config.lr)
