@@ -17,6 +17,7 @@ from typing import Annotated, Any, TypeVar
 
 import typer
 
+from vlmagent.agents.config import VLMConfig
 from vlmagent.errors import VlmAgentError
 
 app = typer.Typer(
@@ -106,7 +107,15 @@ def env_options(image_size: int, fov: int, actions: str) -> dict[str, Any]:
     return {"image_size": image_size, "fov": fov, "actions": actions}
 
 
-# VLM policy options (zeroshot and train); the fields of vlmagent.agents.vlm.VLMConfig.
+# VLM policy options (zeroshot and train); the fields of vlmagent.agents.config.VLMConfig.
+# Unset options (None) keep the config's default, which the help shows.
+_VLM_DEFAULTS = VLMConfig()
+
+
+def _vd(name: str) -> str:
+    return f" (default {getattr(_VLM_DEFAULTS, name)})"
+
+
 ModelOpt = Annotated[
     str | None,
     typer.Option("--model", "-m", help="Hugging Face hub id or local model directory."),
@@ -135,14 +144,35 @@ QuantizeOpt = Annotated[
     str,
     typer.Option("--quantize", help="auto (4bit on CUDA, none on CPU), 4bit (NF4), 8bit, none."),
 ]
-LoraROpt = Annotated[int, typer.Option("--lora-r", help="LoRA rank.")]
-LoraAlphaOpt = Annotated[float, typer.Option("--lora-alpha", help="LoRA alpha.")]
-LoraDropoutOpt = Annotated[float, typer.Option("--lora-dropout", help="LoRA dropout.")]
+LoraROpt = Annotated[int | None, typer.Option("--lora-r", help="LoRA rank." + _vd("lora_r"))]
+LoraAlphaOpt = Annotated[
+    float | None, typer.Option("--lora-alpha", help="LoRA alpha." + _vd("lora_alpha"))
+]
+LoraDropoutOpt = Annotated[
+    float | None, typer.Option("--lora-dropout", help="LoRA dropout." + _vd("lora_dropout"))
+]
 LoraTargetsOpt = Annotated[
-    str,
+    str | None,
     typer.Option(
         "--lora-targets",
-        help="Comma-separated module names, a regex, or 'language' (the language model only).",
+        help="Comma-separated module names, a regex, or 'language' (the language model only)."
+        + _vd("lora_targets"),
+    ),
+]
+ValueInputOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--value-input",
+        help="What the value head reads: 'last' (the state prompt's last token), 'mean' (mean "
+        "over the state prompt's tokens) or 'last+mean'." + _vd("value_input"),
+    ),
+]
+DetachValueOpt = Annotated[
+    bool | None,
+    typer.Option(
+        "--detach-value/--no-detach-value",
+        help="Keep the value loss out of the LoRA adapters (only the policy loss trains "
+        "them)." + _vd("detach_value"),
     ),
 ]
 NoImageOpt = Annotated[bool, typer.Option("--no-image", help="Ablation: leave the image out.")]
@@ -186,6 +216,8 @@ def vlm_options(
     state_template: str | None,
     action_template: str | None,
     trust_remote_code: bool,
+    value_input: str | None = None,
+    detach_value: bool | None = None,
 ) -> dict[str, Any]:
     """CLI values -> VLMConfig fields (None means: keep the config's default)."""
     opts: dict[str, Any] = {
@@ -204,6 +236,8 @@ def vlm_options(
         "state_template": state_template,
         "action_template": action_template,
         "trust_remote_code": trust_remote_code,
+        "value_input": value_input,
+        "detach_value": detach_value,
     }
     return {k: v for k, v in opts.items() if v is not None}
 
@@ -369,10 +403,12 @@ def zeroshot(
     dtype: DtypeOpt = "auto",
     device: DeviceOpt = "auto",
     quantize: QuantizeOpt = "auto",
-    lora_r: LoraROpt = 64,
-    lora_alpha: LoraAlphaOpt = 16.0,
-    lora_dropout: LoraDropoutOpt = 0.0,
-    lora_targets: LoraTargetsOpt = "q_proj,k_proj,v_proj",
+    lora_r: LoraROpt = None,
+    lora_alpha: LoraAlphaOpt = None,
+    lora_dropout: LoraDropoutOpt = None,
+    lora_targets: LoraTargetsOpt = None,
+    value_input: ValueInputOpt = None,
+    detach_value: DetachValueOpt = None,
     no_image: NoImageOpt = False,
     no_text: NoTextOpt = False,
     state_template: StateTemplateOpt = None,
@@ -409,6 +445,8 @@ def zeroshot(
             state_template,
             action_template,
             trust_remote_code,
+            value_input,
+            detach_value,
         )
     if dry_run:
         if agent != "vlm":
@@ -500,6 +538,12 @@ def train(
     num_steps: Annotated[int | None, _opt("Steps per env per rollout.", "--num-steps")] = None,
     gamma: Annotated[float | None, _opt("Discount factor.", "--gamma")] = None,
     gae_lambda: Annotated[float | None, _opt("GAE lambda.", "--gae-lambda")] = None,
+    bootstrap_truncation: Annotated[
+        bool | None,
+        _opt("Bootstrap time-limit truncations from the final observation's value (SB3) "
+             "instead of ending the return (a timeout fails these tasks).",
+             "--bootstrap-truncation/--no-bootstrap-truncation"),
+    ] = None,
     clip_coef: Annotated[
         float | None, _opt("Surrogate and value clipping range.", "--clip-coef")
     ] = None,
@@ -518,6 +562,12 @@ def train(
     ent_coef: Annotated[float | None, _opt("Entropy bonus weight.", "--ent-coef")] = None,
     vf_coef: Annotated[float | None, _opt("Value loss weight.", "--vf-coef")] = None,
     max_grad_norm: Annotated[float | None, _opt("Gradient norm clip.", "--max-grad-norm")] = None,
+    clip_per_group: Annotated[
+        bool | None,
+        _opt("Clip the policy's and the value head's gradient norms separately.",
+             "--clip-per-group/--no-clip-per-group"),
+    ] = None,
+    adam_eps: Annotated[float | None, _opt("Adam epsilon.", "--adam-eps")] = None,
     target_kl: Annotated[
         float | None, _opt("Stop an update's epochs above this KL.", "--target-kl")
     ] = None,
@@ -532,6 +582,11 @@ def train(
     ] = None,
     norm_adv: Annotated[
         bool | None, _opt("Normalize advantages per minibatch.", "--norm-adv/--no-norm-adv")
+    ] = None,
+    norm_adv_scope: Annotated[
+        str | None,
+        _opt("Normalize advantages per 'minibatch' or once over the 'batch'.",
+             "--norm-adv-scope"),
     ] = None,
     eval_every: Annotated[
         int | None, _opt("Evaluate on held-out seeds every N steps (0: never).", "--eval-every")
@@ -556,10 +611,12 @@ def train(
     dtype: DtypeOpt = "auto",
     device: DeviceOpt = "auto",
     quantize: QuantizeOpt = "auto",
-    lora_r: LoraROpt = 64,
-    lora_alpha: LoraAlphaOpt = 16.0,
-    lora_dropout: LoraDropoutOpt = 0.0,
-    lora_targets: LoraTargetsOpt = "q_proj,k_proj,v_proj",
+    lora_r: LoraROpt = None,
+    lora_alpha: LoraAlphaOpt = None,
+    lora_dropout: LoraDropoutOpt = None,
+    lora_targets: LoraTargetsOpt = None,
+    value_input: ValueInputOpt = None,
+    detach_value: DetachValueOpt = None,
     no_image: NoImageOpt = False,
     no_text: NoTextOpt = False,
     state_template: StateTemplateOpt = None,
@@ -599,6 +656,7 @@ def train(
         num_steps=num_steps,
         gamma=gamma,
         gae_lambda=gae_lambda,
+        bootstrap_truncation=bootstrap_truncation,
         clip_coef=clip_coef,
         clip_vloss=clip_vloss,
         update_epochs=update_epochs,
@@ -607,11 +665,14 @@ def train(
         ent_coef=ent_coef,
         vf_coef=vf_coef,
         max_grad_norm=max_grad_norm,
+        clip_per_group=clip_per_group,
+        adam_eps=adam_eps,
         target_kl=target_kl,
         lr=lr,
         value_lr=value_lr,
         anneal_lr=anneal_lr,
         norm_adv=norm_adv,
+        norm_adv_scope=norm_adv_scope,
         eval_every=eval_every,
         eval_episodes=eval_episodes,
         final_eval_episodes=final_eval_episodes,
@@ -635,6 +696,8 @@ def train(
             state_template,
             action_template,
             trust_remote_code,
+            value_input,
+            detach_value,
         )
     else:
         opts = {"image_size": cnn_image_size}

@@ -66,7 +66,12 @@ class PPOConfig:
     anneal_lr: bool = True
     """Decay both learning rates linearly to 0 over the run."""
     norm_adv: bool = True
-    """Normalize advantages per minibatch."""
+    """Normalize advantages (zero mean, unit std)."""
+    norm_adv_scope: str = "minibatch"
+    """Where advantages are normalized: per ``minibatch`` (CleanRL) or once over the
+    whole ``batch`` (the rollout's real transitions). With small minibatches and sparse
+    rewards, per-minibatch normalization scales a minibatch without any episode outcome
+    (pure noise) up to the same size as one that holds the outcomes."""
     seed: int = 1
     """Seed of torch/numpy/random and of the env resets (``seed + i`` for env i)."""
     eval_every: int = 0
@@ -107,6 +112,10 @@ class PPOConfig:
         for name in ("clip_coef", "lr", "value_lr", "max_grad_norm"):
             if getattr(self, name) <= 0:
                 raise VlmAgentError(f"{name} must be positive, not {getattr(self, name)}")
+        if self.norm_adv_scope not in ("minibatch", "batch"):
+            raise VlmAgentError(
+                f"norm_adv_scope must be 'minibatch' or 'batch', not {self.norm_adv_scope!r}"
+            )
         if self.ent_coef < 0 or self.vf_coef < 0:
             raise VlmAgentError("ent_coef and vf_coef must not be negative")
 

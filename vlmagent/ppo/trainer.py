@@ -278,6 +278,11 @@ def ppo_update(
     b_values = _flatten(rollout.values).to(device)
     b_advantages = _flatten(advantages).to(device)
     b_returns = _flatten(returns).to(device)
+    per_minibatch = config.norm_adv and config.norm_adv_scope == "minibatch"
+    if config.norm_adv and not per_minibatch:
+        # Over the rollout's real transitions, once (autoreset steps stay 0 and unused).
+        b_advantages = b_advantages.clone()
+        b_advantages[b_inds] = normalize_advantages(b_advantages[b_inds])
 
     keys = ("policy_loss", "value_loss", "entropy", "approx_kl", "old_approx_kl", "clipfrac")
     sums = dict.fromkeys(keys, 0.0)
@@ -298,7 +303,7 @@ def ppo_update(
                 if n == 0:
                     continue
                 mb_advantages = b_advantages[mb_inds]
-                if config.norm_adv:
+                if per_minibatch:
                     mb_advantages = normalize_advantages(mb_advantages)
                 newlogprob, entropy, newvalue = agent.evaluate_actions(
                     rollout.flat_obs(mb_inds), b_actions[mb_inds]

@@ -1,0 +1,62 @@
+"""The VLM agent's settings: a light module (no torch), so the CLI can show the defaults."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from vlmagent.prompts import DEFAULT_ACTION_TEMPLATE, DEFAULT_STATE_TEMPLATE
+
+#: The paper's model (``--model HuggingFaceM4/idefics-9b-instruct``).
+PAPER_MODEL = "HuggingFaceM4/idefics-9b-instruct"
+#: The default: the bundled, pretrained ``vlmagent-tiny`` (runs on a laptop CPU).
+DEFAULT_MODEL = "tiny"
+
+
+@dataclass
+class VLMConfig:
+    """Everything needed to build (and rebuild) a VLM agent."""
+
+    model: str = DEFAULT_MODEL
+    """Hugging Face hub id, local model directory, or ``tiny`` (the bundled model)."""
+    scoring: str = "prefix"
+    """``prefix`` (shared prefix, one packed forward per state; default) or ``full``
+    (one forward per prompt)."""
+    action_norm: str = "sum"
+    """``sum`` (Eq. 1), ``token`` or ``word`` (divide by the action's token/word count)."""
+    dtype: str = "auto"
+    """``auto`` (bf16 on CUDA, fp32 on CPU), ``bf16``, ``fp16`` or ``fp32``."""
+    device: str = "auto"
+    """``auto`` (CUDA when available), ``cpu`` or ``cuda``."""
+    quantize: str = "auto"
+    """``auto`` (4bit on CUDA, none on CPU), ``4bit`` (NF4), ``8bit`` or ``none``."""
+    lora_r: int = 64
+    """LoRA rank (the paper's 64)."""
+    lora_alpha: float = 16
+    """LoRA scaling numerator (the paper's 16)."""
+    lora_dropout: float = 0.0
+    """LoRA dropout (the paper's 0)."""
+    lora_targets: str = "q_proj,k_proj,v_proj"
+    """Module names (comma-separated), a regex, or ``language`` (language model only)."""
+    use_image: bool = True
+    """Give the model the image (``--no-image`` ablation turns it off)."""
+    use_text: bool = True
+    """Give the model the description (``--no-text`` ablation turns it off)."""
+    state_template: str = DEFAULT_STATE_TEMPLATE
+    """State prompt; ``{}`` is replaced by the environment's description."""
+    action_template: str = DEFAULT_ACTION_TEMPLATE
+    """Action prompt; ``{}`` is replaced by each action's name."""
+    trust_remote_code: bool = False
+    """Allow custom modelling code from the hub (off unless asked)."""
+    value_input: str = "last"
+    """What the value head reads from the prefix pass: ``last`` (the hidden state of the
+    state prompt's last token), ``mean`` (mean over the state prompt's tokens) or
+    ``last+mean`` (both, concatenated)."""
+    detach_value: bool = False
+    """Train the value head on a detached hidden state, so the value loss does not move
+    the LoRA adapters (only the policy loss does)."""
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> VLMConfig:
+        known = {f for f in cls.__dataclass_fields__}
+        return cls(**{k: v for k, v in data.items() if k in known})
