@@ -87,7 +87,7 @@ def run_env(env: str, seeds: list[int], args: argparse.Namespace, ppo: dict[str,
         t0 = time.perf_counter()
         with contextlib.redirect_stdout(io.StringIO()):  # BabyAI's "Sampling rejected"
             runs.start_training("vlm", env, config, run_dir, env_options={},
-                                agent_options=dict(vlm))
+                                agent_options=runs.agent_options("vlm", "default", vlm))
         train_s += time.perf_counter() - t0
         steps += config.total_steps // config.batch_size * config.batch_size
         agent, _ = runs.load_for_eval(run_dir / "final")

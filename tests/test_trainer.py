@@ -230,6 +230,47 @@ def test_grad_accum_averages_minibatch_gradients_into_one_step():
     assert torch.allclose(seen[0], (grads[0] + grads[1]) / 2, atol=1e-6)
 
 
+@pytest.mark.parametrize("scope", ["batch", "minibatch"])
+def test_advantages_are_normalized_over_the_scope_asked_for(scope):
+    """norm_adv_scope="batch": advantages normalized once over the rollout's real
+    transitions; "minibatch": per minibatch (CleanRL). One optimizer step over two
+    minibatches, checked against the loss computed by hand."""
+    from vlmagent.ppo.loss import entropy_loss, normalize_advantages, policy_loss, value_loss
+
+    agent = cnn_agent("frozenlake")
+    rollout, adv, ret = frozenlake_rollout(agent)
+    config = tiny_config(num_minibatches=2, update_epochs=1, grad_accum=2, max_grad_norm=1e9,
+                         norm_adv_scope=scope)
+    params = [p for ps in agent.trainable_groups().values() for p in ps]
+    seen = []
+
+    class Spy(torch.optim.SGD):
+        def step(self, closure=None):
+            seen.append(torch.cat([p.grad.reshape(-1) for p in params]).clone())
+            return super().step(closure)
+
+    ref_agent = copy.deepcopy(agent)
+    ppo_update(agent, Spy(params, lr=0.0), params, rollout, adv, ret, config,
+               np.random.default_rng(0))
+    valid = np.flatnonzero(rollout.valid.reshape(-1).numpy())
+    flat_adv = adv.reshape(-1).clone()
+    if scope == "batch":
+        flat_adv[valid] = normalize_advantages(flat_adv[valid])
+    perm = np.random.default_rng(0).permutation(valid)
+    ref_params = [p for ps in ref_agent.trainable_groups().values() for p in ps]
+    grads = []
+    for mb in np.array_split(perm, 2):
+        ref_agent.zero_grad()
+        lp, en, v = ref_agent.evaluate_actions(rollout.flat_obs(mb), rollout.actions.reshape(-1)[mb])
+        mb_adv = flat_adv[mb] if scope == "batch" else normalize_advantages(flat_adv[mb])
+        pg = policy_loss(lp, rollout.logprobs.reshape(-1)[mb], mb_adv, config.clip_coef)
+        vl = value_loss(v, rollout.values.reshape(-1)[mb], ret.reshape(-1)[mb], config.clip_coef,
+                        config.clip_vloss)
+        (pg.pg_loss - config.ent_coef * entropy_loss(en) + config.vf_coef * vl).backward()
+        grads.append(torch.cat([p.grad.reshape(-1) for p in ref_params]))
+    assert torch.allclose(seen[0], (grads[0] + grads[1]) / 2, atol=1e-6)
+
+
 def test_grad_accum_sets_the_number_of_optimizer_steps():
     agent = cnn_agent("frozenlake")
     rollout, adv, ret = frozenlake_rollout(agent)

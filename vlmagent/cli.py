@@ -699,6 +699,7 @@ def train(
             value_input,
             detach_value,
         )
+        opts = runs.agent_options(agent, preset, opts)
     else:
         opts = {"image_size": cnn_image_size}
     if dry_run:

@@ -114,7 +114,8 @@ def run_cell(
             config = runs.ppo_config(
                 cell.agent, preset, {"total_steps": total_steps, "seed": cell.seed}
             )
-            options = vlm_opts if cell.agent == "vlm" else {}
+            options = runs.agent_options(cell.agent, preset, vlm_opts) if cell.agent == "vlm" \
+                else {}
             result = runs.start_training(
                 cell.agent,
                 cell.env,

@@ -36,6 +36,13 @@ def ppo_config(agent_kind: str, preset_name: str, overrides: dict[str, Any]) -> 
     return dataclasses.replace(base, **given)
 
 
+def agent_options(agent_kind: str, preset_name: str, given: dict[str, Any]) -> dict[str, Any]:
+    """The agent settings of a run: the preset's (:data:`AGENT_PRESETS`), then the user's."""
+    from vlmagent.ppo.config import preset_agent_options
+
+    return {**preset_agent_options(preset_name, agent_kind), **given}
+
+
 def build_agent(
     agent_kind: str, env: str, env_options: dict[str, Any], options: dict[str, Any], seed: int
 ) -> Any:

@@ -188,6 +188,21 @@ PRESETS: dict[str, dict[str, PPOConfig]] = {
 PRESETS["random"] = PRESETS["cnn"]
 
 
+#: Agent settings that come with a preset (fields of the agent's config, e.g.
+#: ``VLMConfig``); options the user gives win over them. ``paper`` keeps the paper's.
+AGENT_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    "vlm": {
+        "paper": {},
+        "default": {},
+    },
+}
+
+
+def preset_agent_options(name: str, agent_kind: str = "vlm") -> dict[str, Any]:
+    """The agent settings of preset ``name`` for ``agent_kind`` (empty when none)."""
+    return dict(AGENT_PRESETS.get(agent_kind, {}).get(name, {}))
+
+
 def preset_names(agent_kind: str) -> list[str]:
     """Preset names available for ``agent_kind``."""
     return list(PRESETS.get(agent_kind, PRESETS["cnn"]))
