@@ -53,19 +53,35 @@ class Agent(nn.Module):
         self, obs: Obs, greedy: bool = False
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Sample (or, with ``greedy``, take the most likely) action for each observation."""
+        actions, logprobs, values, _ = self.act_full(obs, greedy)
+        return actions, logprobs, values
+
+    @torch.no_grad()
+    def act_full(
+        self, obs: Obs, greedy: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`act` plus the log-probabilities of every action, (B, A): what PPO keeps
+        to measure the exact KL between the rollout's policy and the updated one."""
         logits, values = self.policy(obs)
         dist = Categorical(logits=logits.float())
         actions = logits.argmax(-1) if greedy else dist.sample()
-        return actions, dist.log_prob(actions), values.float()
+        return actions, dist.log_prob(actions), values.float(), dist.logits
 
     def evaluate_actions(
         self, obs: Obs, actions: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Log-probabilities and entropy of ``actions`` under the current policy, and values."""
+        logprob, entropy, values, _ = self.evaluate_full(obs, actions)
+        return logprob, entropy, values
+
+    def evaluate_full(
+        self, obs: Obs, actions: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`evaluate_actions` plus the log-probabilities of every action, (B, A)."""
         logits, values = self.policy(obs)
         dist = Categorical(logits=logits.float())
         actions = actions.to(logits.device)
-        return dist.log_prob(actions), dist.entropy(), values.float()
+        return dist.log_prob(actions), dist.entropy(), values.float(), dist.logits
 
     @torch.no_grad()
     def action_probs(self, obs: Obs) -> torch.Tensor:

@@ -55,6 +55,12 @@ class PPOConfig:
     clip_per_group: bool = False
     """Clip the gradient norm of each optimizer group ("policy", "value") separately
     instead of globally, so the value head's gradient cannot shrink the policy's step."""
+    kl_coef: float = 0.0
+    """Weight of the exact KL(rollout policy || current policy) over every action in the
+    loss (a soft trust region)."""
+    max_kl: float | None = None
+    """Stop an update as soon as a minibatch's exact KL from the rollout's policy exceeds
+    this (that minibatch's step is not taken)."""
     target_kl: float | None = None
     """Stop the epochs of an update early once the mean approx KL exceeds this."""
     lr: float = 1e-4
@@ -116,6 +122,8 @@ class PPOConfig:
             raise VlmAgentError(
                 f"norm_adv_scope must be 'minibatch' or 'batch', not {self.norm_adv_scope!r}"
             )
+        if self.kl_coef < 0 or (self.max_kl is not None and self.max_kl <= 0):
+            raise VlmAgentError("kl_coef must not be negative and max_kl must be positive")
         if self.ent_coef < 0 or self.vf_coef < 0:
             raise VlmAgentError("ent_coef and vf_coef must not be negative")
 

@@ -185,6 +185,9 @@ class Rollout:
     next_value: torch.Tensor
     """(N,) value of the observation after the last step."""
     episodes: list[Episode] = field(default_factory=list)
+    action_log_probs: torch.Tensor | None = None
+    """(T, N, A) log-probabilities of every action under the rollout's policy (for the
+    exact KL of an update); None when not recorded."""
 
     @property
     def num_steps(self) -> int:
@@ -219,10 +222,12 @@ def collect_rollout(agent: Agent, runner: EnvRunner, num_steps: int) -> Rollout:
     terminated = torch.zeros(num_steps, n, dtype=torch.bool)
     truncated = torch.zeros(num_steps, n, dtype=torch.bool)
     episodes: list[Episode] = []
+    all_logprobs: list[torch.Tensor] = []
     for step in range(num_steps):
         obs = runner.next_obs
         obs_steps.append(obs)
-        action, logprob, value = agent.act(obs)
+        action, logprob, value, action_logprobs = agent.act_full(obs)
+        all_logprobs.append(action_logprobs.float().cpu())
         actions[step] = action.cpu()
         logprobs[step] = logprob.float().cpu()
         values[step] = value.float().cpu()
@@ -251,4 +256,5 @@ def collect_rollout(agent: Agent, runner: EnvRunner, num_steps: int) -> Rollout:
         valid=valid_mask(terminated, truncated, first_done),
         next_value=next_value.float().cpu(),
         episodes=episodes,
+        action_log_probs=torch.stack(all_logprobs),  # (T, N, A)
     )

@@ -27,13 +27,21 @@ CleanRL):
    minibatch mean), before clipping. Advantage normalization stays per rank and
    minibatch. Trainable parameters are broadcast from rank 0 at the start. Metrics,
    evaluations and checkpoints come from rank 0; episode statistics gather all ranks.
-6. **Metrics** are means over all minibatches of the update (CleanRL logs the last one).
+6. **Metrics** are means over all minibatches of the update (CleanRL logs the last one);
+   ``kl`` is the exact KL(rollout policy || current policy) over every action (the
+   rollout keeps every action's log-probability), next to PPO's sampled ``approx_kl``.
 7. **Exact resume**: checkpoints carry optimizer/scheduler state, every RNG state and the
    envs' replay state (:class:`~vlmagent.ppo.rollout.EnvRunner`), so on the CPU a
    resumed run writes the same ``metrics.jsonl`` lines (``sps`` aside) as one that was
    never stopped. Ctrl-C (KeyboardInterrupt) rolls the agent and optimizer back to the
    last finished update, saves ``checkpoints/step-N/`` and returns status
    ``"interrupted"``.
+
+8. **A KL trust region** on the full action distribution: ``kl_coef`` adds
+   ``kl_coef * KL(rollout policy || current policy)`` to the loss, and ``max_kl`` stops
+   the update (its remaining minibatches and epochs, the current step not taken) as
+   soon as a minibatch's policy has moved further than that from the rollout's (SB3 stops
+   on its sampled estimate; one destructive step of a small LoRA model can undo a run).
 
 The agent stays in ``train()`` mode for rollouts too (the bitsandbytes 4-bit trap in
 PLATFORM.md); rollouts run under ``torch.no_grad`` via ``agent.act``.
@@ -88,6 +96,7 @@ TB_TAGS = {
     "old_approx_kl": "losses/old_approx_kl",
     "clipfrac": "losses/clipfrac",
     "explained_variance": "losses/explained_variance",
+    "kl": "losses/kl",
     "grad_norm": "losses/grad_norm",
 }
 
@@ -225,6 +234,16 @@ def rollout_advantages(rollout: Rollout, config: PPOConfig) -> tuple[torch.Tenso
                        lam=config.gae_lambda)
 
 
+def exact_kl(old_log_probs: torch.Tensor, new_log_probs: torch.Tensor) -> torch.Tensor:
+    """Mean over states of KL(old || new) of the full action distributions, (B, A) each.
+
+    Exact, not PPO's sampled estimate: every action's probability is known, so the
+    update can see how far the whole policy moved, also on the actions not taken.
+    """
+    p_old = old_log_probs.exp()
+    return (p_old * (old_log_probs - new_log_probs)).sum(-1).mean()
+
+
 def _flatten(x: torch.Tensor) -> torch.Tensor:
     return x.reshape(-1)  # (T, N) -> (T * N,)
 
@@ -284,11 +303,20 @@ def ppo_update(
         b_advantages = b_advantages.clone()
         b_advantages[b_inds] = normalize_advantages(b_advantages[b_inds])
 
-    keys = ("policy_loss", "value_loss", "entropy", "approx_kl", "old_approx_kl", "clipfrac")
+    b_old_all = None  # (T * N, A) every action's log-probability at rollout time
+    if rollout.action_log_probs is not None:
+        b_old_all = rollout.action_log_probs.reshape(-1, rollout.action_log_probs.shape[-1])
+        b_old_all = b_old_all.to(device)
+
+    keys = ("policy_loss", "value_loss", "entropy", "approx_kl", "old_approx_kl", "clipfrac",
+            "kl")
     sums = dict.fromkeys(keys, 0.0)
     samples = 0
     grad_norms: list[float] = []
+    stopped = False  # max_kl reached: the rest of the update is skipped (deviation 8)
     for _epoch in range(config.update_epochs):
+        if stopped:
+            break
         perm = perm_rng.permutation(b_inds)
         epoch_kl = torch.zeros(2)  # (sum of approx_kl * n, n)
         minibatches = np.array_split(perm, config.num_minibatches)
@@ -300,14 +328,23 @@ def ppo_update(
                 optimizer.zero_grad(set_to_none=True)
             for mb_inds in group:
                 n = len(mb_inds)
+                newlogprob, entropy, newvalue, new_all = agent.evaluate_full(
+                    rollout.flat_obs(mb_inds), b_actions[mb_inds]
+                ) if n else (None, None, None, None)
+                kl = torch.zeros((), device=device)
+                if n and b_old_all is not None:
+                    kl = exact_kl(b_old_all[mb_inds], new_all)
+                if config.max_kl is not None:
+                    # Every rank decides together (no rank may skip a collective).
+                    over = float(n > 0 and float(kl) > config.max_kl)
+                    if float(_all_reduce_sum(torch.tensor([over]), world)[0]) > 0:
+                        stopped = True
+                        break
                 if n == 0:
                     continue
                 mb_advantages = b_advantages[mb_inds]
                 if per_minibatch:
                     mb_advantages = normalize_advantages(mb_advantages)
-                newlogprob, entropy, newvalue = agent.evaluate_actions(
-                    rollout.flat_obs(mb_inds), b_actions[mb_inds]
-                )
                 pg = policy_loss(newlogprob, b_logprobs[mb_inds], mb_advantages, config.clip_coef)
                 v_loss = value_loss(
                     newvalue, b_values[mb_inds], b_returns[mb_inds], config.clip_coef,
@@ -315,16 +352,20 @@ def ppo_update(
                 )
                 ent = entropy_loss(entropy)
                 loss = pg.pg_loss - config.ent_coef * ent + config.vf_coef * v_loss
+                if config.kl_coef:
+                    loss = loss + config.kl_coef * kl
                 if loss.requires_grad:
                     (loss / len(group)).backward()
                 for key, value in zip(
                     keys,
-                    (pg.pg_loss, v_loss, ent, pg.approx_kl, pg.old_approx_kl, pg.clipfrac),
+                    (pg.pg_loss, v_loss, ent, pg.approx_kl, pg.old_approx_kl, pg.clipfrac, kl),
                     strict=True,
                 ):
                     sums[key] += float(value.detach()) * n
                 samples += n
                 epoch_kl += torch.tensor([float(pg.approx_kl) * n, n])
+            if stopped:
+                break
             if optimizer is not None:
                 # Every rank reaches this once per group, even with no samples.
                 _sync_gradients(params, sum(len(mb) for mb in group), world)
