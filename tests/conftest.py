@@ -1,4 +1,5 @@
 import os
+import tempfile
 
 # No model hub in tests: a hub id must fail fast instead of retrying for minutes.
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -6,6 +7,8 @@ os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("MPLBACKEND", "Agg")
+# Cached baseline evaluations (vlmagent.heldout) go to a fresh folder, not ~/.cache.
+os.environ.setdefault("VLMAGENT_CACHE_DIR", tempfile.mkdtemp(prefix="vlmagent-cache-"))
 
 
 # --- tiny local models (vlmagent.models.tiny), built once per session -------------

@@ -51,6 +51,20 @@ def test_train_writes_the_run_layout(vlm_run) -> None:
         assert (final / name).is_file(), name
 
 
+def test_train_ends_comparing_the_final_policy_with_zero_shot(vlm_run) -> None:
+    out, summary = vlm_run
+    held = summary["heldout"]
+    saved = json.loads((out / "heldout.json").read_text())
+    assert saved["summary"] == held["summary"]
+    assert held["baseline"] == "zero-shot" and held["final"]["episodes"] == 20
+    assert held["final"]["seeds"] == held["start"]["seeds"]  # the same held-out episodes
+    diff = held["final"]["mean_return"] - held["start"]["mean_return"]
+    assert held["diff"]["mean_diff"] == pytest.approx(diff)
+    assert held["summary"] == (
+        f"final policy {held['final']['mean_return']:.2f} vs zero-shot "
+        f"{held['start']['mean_return']:.2f} on 20 held-out episodes ({diff:+.2f})")
+
+
 def test_eval_rebuilds_the_trained_agent(vlm_run, tmp_path) -> None:
     out, _ = vlm_run
     res = invoke("eval", "--checkpoint", out / "final", "--episodes", "2", "--json",
@@ -208,6 +222,7 @@ def test_train_with_the_progress_display(tmp_path) -> None:
     assert res.exit_code == 0, res.output
     assert "trained 64 steps" in res.output
     assert "vlmagent eval --checkpoint" in res.output
+    assert "held-out episodes" in res.output and " vs random " in res.output
 
 
 def test_accelerate_launch_two_processes_through_the_cli(tmp_path) -> None:

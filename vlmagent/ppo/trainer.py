@@ -336,7 +336,7 @@ def ppo_update(
                     kl = exact_kl(b_old_all[mb_inds], new_all)
                 if config.max_kl is not None:
                     # Every rank decides together (no rank may skip a collective).
-                    over = float(n > 0 and float(kl) > config.max_kl)
+                    over = float(n > 0 and float(kl.detach()) > config.max_kl)
                     if float(_all_reduce_sum(torch.tensor([over]), world)[0]) > 0:
                         stopped = True
                         break
