@@ -94,6 +94,15 @@ def run_env(env: str, seeds: list[int], args: argparse.Namespace, ppo: dict[str,
         t1 = time.perf_counter()
         with contextlib.redirect_stdout(io.StringIO()):
             held = final_vs_start(agent, env, episodes=args.episodes, seed=seed)
+        # Result files that `vlmagent compare OUT` pairs into the findings (Q3 here).
+        from vlmagent.fileio import write_json_atomic
+
+        model = runs.agent_model(agent)
+        write_json_atomic(out / env / f"eval-seed{seed}" / "result.json", runs.result_row(
+            "eval", env, "vlm", model, seed, False, held.final,
+            checkpoint=str((run_dir / "final").resolve()), global_step=config.total_steps))
+        write_json_atomic(out / env / f"zeroshot-seed{seed}" / "result.json", runs.result_row(
+            "zeroshot", env, "vlm", model, seed, False, held.baseline))
         finals += held.final.returns
         starts += held.baseline.returns
         per_seed.append({"seed": seed, "final": held.final.mean_return,
