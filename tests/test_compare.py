@@ -417,3 +417,16 @@ def test_compare_writes_findings_next_to_the_figure(tmp_path: Path):
     assert saved == out["findings"]
     assert "Q2: zero-shot above random" in (tmp_path / "fig" / "findings.md").read_text()
     json.dumps(out, allow_nan=False)  # JSON-safe
+
+
+def test_train_runs_of_different_models_are_kept_apart_as_the_trainer_writes_them(tmp_path: Path):
+    """The trainer stores the base model under config["agent"]["model"]."""
+    for name, model in (("a", "/models/small"), ("b", "/models/large")):
+        run = tmp_path / name
+        run.mkdir()
+        (run / "config.json").write_text(json.dumps(
+            {"env": "fetch", "agent": {"kind": "vlm", "model": model}, "seed": 1}))
+        (run / "metrics.jsonl").write_text(json.dumps(
+            {"global_step": 256, "mean_return": 0.5, "success_rate": 0.5}) + "\n")
+    labels = {g.label for g in group_runs(load_runs([tmp_path]))}
+    assert labels == {"VLM-PPO [small]", "VLM-PPO [large]"}

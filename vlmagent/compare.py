@@ -213,6 +213,16 @@ def _is_train_config(path: Path) -> bool:
     return isinstance(config, dict) and "env" in config and "agent" in config
 
 
+def _train_model(config: dict[str, Any]) -> str | None:
+    """The base model of a train run: the trainer stores it under ``agent.model`` (a
+    top-level ``model`` is accepted too)."""
+    agent = config.get("agent")
+    for model in (agent.get("model") if isinstance(agent, dict) else None, config.get("model")):
+        if isinstance(model, str):
+            return model
+    return None
+
+
 def _load_train(run_dir: Path) -> Run:
     config_path, metrics_path = run_dir / CONFIG_FILE, run_dir / METRICS_FILE
     if not config_path.is_file():
@@ -231,7 +241,7 @@ def _load_train(run_dir: Path) -> Run:
         env=config["env"],
         label=_train_label(config.get("agent")),
         seed=_seed(config.get("seed")),
-        model=config.get("model") if isinstance(config.get("model"), str) else None,
+        model=_train_model(config),
         metrics=_curve(metrics_path),
         evals=evals,
     )
