@@ -383,3 +383,35 @@ def test_two_processes_keep_identical_parameters(tmp_path):
     state = load_checkpoint(out / "final").trainer_state()
     seeds = [r["envs"]["seeds"] for r in state["ranks"]]
     assert seeds == [[1, 2], [3, 4]]  # seed + rank * num_envs + i
+
+
+def test_max_kl_stops_the_update_once_the_policy_moved_that_far():
+    """The first minibatch sees the rollout's own policy (exact KL 0) and steps; with a
+    tiny max_kl the next minibatch has moved past it, so the update stops there."""
+    agent = cnn_agent("frozenlake")
+    rollout, adv, ret = frozenlake_rollout(agent)
+    assert rollout.action_log_probs.shape == (*rollout.actions.shape, 4)
+    for max_kl, expected_steps in ((None, 2 * 4), (1e-12, 1)):
+        copy_ = copy.deepcopy(agent)
+        params = [p for ps in copy_.trainable_groups().values() for p in ps]
+        count: list[int] = []
+
+        class Counting(torch.optim.Adam):
+            def step(self, closure=None, count=count):
+                count.append(1)
+                return super().step(closure)
+
+        config = tiny_config(num_minibatches=4, update_epochs=2, max_kl=max_kl)
+        stats = ppo_update(copy_, Counting(params, lr=1e-2), params, rollout, adv, ret, config,
+                           np.random.default_rng(0))
+        assert len(count) == expected_steps
+        assert stats["kl"] >= 0
+
+
+def test_exact_kl_against_a_hand_computed_value():
+    from vlmagent.ppo.trainer import exact_kl
+
+    old = torch.log(torch.tensor([[0.5, 0.25, 0.25], [1 / 3, 1 / 3, 1 / 3]]))
+    new = torch.log(torch.tensor([[0.25, 0.5, 0.25], [1 / 3, 1 / 3, 1 / 3]]))
+    # First state: 0.5 ln 2 + 0.25 ln 0.5 = 0.25 ln 2; second: 0.
+    assert float(exact_kl(old, new)) == pytest.approx(0.25 * np.log(2) / 2)
