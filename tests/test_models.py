@@ -205,3 +205,38 @@ def test_dry_run_idefics_9b_weight_bytes_follow_the_quantization(tmp_path):
     assert 2 * bf16["total_params"] < bf16["weight_bytes"] < 2.1 * bf16["total_params"]
     assert 0.5 * bf16["weight_bytes"] < q8["weight_bytes"] < 0.6 * bf16["weight_bytes"]
     assert 0.28 * bf16["weight_bytes"] < q4["weight_bytes"] < 0.33 * bf16["weight_bytes"]
+
+
+class _Loaded(Exception):
+    """Raised by a patched from_pretrained to hand back what it was asked for."""
+
+
+@pytest.mark.parametrize("quantize", ["4bit", "none"])
+def test_each_process_loads_onto_its_own_gpu(tiny_idefics_dir, monkeypatch, quantize):
+    """Under accelerate/torchrun (LOCAL_RANK set, 4 GPUs), rank 2 must ask from_pretrained
+    for cuda:2: a 4-bit model cannot be moved after loading."""
+    from transformers import AutoModelForImageTextToText
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 4)
+    monkeypatch.setenv("LOCAL_RANK", "2")
+    seen = {}
+
+    def fake_from_pretrained(source, **kwargs):
+        seen.update(kwargs)
+        raise _Loaded
+
+    monkeypatch.setattr(AutoModelForImageTextToText, "from_pretrained", fake_from_pretrained)
+    assert resolve_device("auto") == torch.device("cuda:2")
+    assert resolve_device("cuda") == torch.device("cuda:2")
+    assert resolve_device("cuda:1") == torch.device("cuda:1")  # as given
+    with pytest.raises(_Loaded):
+        load_model(str(tiny_idefics_dir), device="auto", quantize=quantize)
+    if quantize == "4bit":
+        assert seen["device_map"] == {"": "cuda:2"}
+        assert seen["quantization_config"].load_in_4bit
+    else:
+        assert "device_map" not in seen  # full precision: loaded, then moved to cuda:2
+    monkeypatch.setenv("LOCAL_RANK", "4")
+    with pytest.raises(VlmAgentError, match="LOCAL_RANK=4 has no GPU"):
+        resolve_device("auto")

@@ -13,6 +13,7 @@ gradient is silently zero. :func:`defuse_cpu_4bit` turns that kernel off on ever
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import torch
@@ -26,13 +27,26 @@ SKIP_QUANTIZE = ["lm_head", "embed_tokens"]
 
 
 def resolve_device(device: str = "auto") -> torch.device:
-    """``auto`` -> CUDA when available, else CPU."""
+    """``auto`` -> CUDA when available, else CPU; ``cuda`` -> this process's GPU.
+
+    Under ``accelerate launch`` / ``torchrun`` each process owns GPU ``LOCAL_RANK``, so
+    ``auto`` and ``cuda`` mean ``cuda:LOCAL_RANK`` there (a 4-bit model cannot be moved
+    after loading: it must be loaded onto the right GPU). ``cuda:N`` is taken as given.
+    """
     if device in (None, "auto"):
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        device = "cuda" if torch.cuda.is_available() else "cpu"
     if device not in ("cpu", "cuda") and not str(device).startswith("cuda:"):
         raise VlmAgentError(f"unknown device {device!r}; choose auto, cpu or cuda")
     if str(device).startswith("cuda") and not torch.cuda.is_available():
         raise VlmAgentError("--device cuda was asked for but no CUDA GPU is available")
+    if device == "cuda":
+        local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+        count = torch.cuda.device_count()
+        if local_rank >= count:
+            raise VlmAgentError(
+                f"process LOCAL_RANK={local_rank} has no GPU of its own ({count} visible)"
+            )
+        device = f"cuda:{local_rank}"
     return torch.device(device)
 
 
