@@ -95,8 +95,8 @@ def test_update_time_log_probs_equal_rollout_time_log_probs(tiny_idefics_dir):
 
 @pytest.mark.parametrize("value_input", ["last", "mean", "last+mean"])
 def test_value_head_fits_a_known_return_function(value_input):
-    """Through the whole agent (scoring -> value features -> head), the value head fits a
-    return that is a function of the state. Two states can have almost the same features
+    """The value head fits a return that is a function of the state, checked through the
+    whole agent (scoring -> value features -> head). Two states can have almost the same features
     (0.09 apart where others are 3-7), so the return is made a function of the features:
     a squashed random projection, the kind of function the head must be able to learn."""
     seed_everything(0)
@@ -114,11 +114,12 @@ def test_value_head_fits_a_known_return_function(value_input):
     z = (h - h.mean(0)) / (h.std(0) + 1e-6)
     target = torch.sigmoid(z @ torch.randn(h.shape[1], generator=torch.Generator().manual_seed(0))
                            / h.shape[1] ** 0.5)
+    # The head trains on the features (fixed: only the head is in the optimizer); the
+    # check at the end goes through the whole agent again.
     opt = torch.optim.Adam(agent.trainable_groups()["value"], lr=1e-3)
     for _ in range(300):
         opt.zero_grad()
-        _, value = agent.policy(obs)
-        ((value - target) ** 2).mean().backward()
+        ((agent.value_head(h) - target) ** 2).mean().backward()
         opt.step()
     with torch.no_grad():
         _, value = agent.policy(obs)
