@@ -271,23 +271,28 @@ def test_advantages_are_normalized_over_the_scope_asked_for(scope):
     assert torch.allclose(seen[0], (grads[0] + grads[1]) / 2, atol=1e-6)
 
 
+def optimizer_steps(agent, rollout, adv, ret, config, lr=0.0) -> tuple[int, dict]:
+    """(optimizer steps taken, stats) of one update of a copy of ``agent`` (Adam)."""
+    agent = copy.deepcopy(agent)
+    params = [p for ps in agent.trainable_groups().values() for p in ps]
+    count: list[int] = []
+
+    class Counting(torch.optim.Adam):
+        def step(self, closure=None):
+            count.append(1)
+            return super().step(closure)
+
+    stats = ppo_update(agent, Counting(params, lr=lr), params, rollout, adv, ret, config,
+                       np.random.default_rng(0))
+    return len(count), stats
+
+
 def test_grad_accum_sets_the_number_of_optimizer_steps():
     agent = cnn_agent("frozenlake")
     rollout, adv, ret = frozenlake_rollout(agent)
     for accum, expected in ((1, 5), (2, 3), (5, 1)):
-        copy_ = copy.deepcopy(agent)
-        params = [p for ps in copy_.trainable_groups().values() for p in ps]
-        count: list[int] = []
-
-        class Counting(torch.optim.SGD):
-            def step(self, closure=None, count=count):
-                count.append(1)
-                return super().step(closure)
-
         config = tiny_config(num_minibatches=5, update_epochs=2, grad_accum=accum)
-        ppo_update(copy_, Counting(params, lr=0.0), params, rollout, adv, ret, config,
-                   np.random.default_rng(0))
-        assert len(count) == 2 * expected
+        assert optimizer_steps(agent, rollout, adv, ret, config)[0] == 2 * expected
 
 
 def test_autoreset_steps_do_not_affect_the_update():
@@ -392,19 +397,9 @@ def test_max_kl_stops_the_update_once_the_policy_moved_that_far():
     rollout, adv, ret = frozenlake_rollout(agent)
     assert rollout.action_log_probs.shape == (*rollout.actions.shape, 4)
     for max_kl, expected_steps in ((None, 2 * 4), (1e-12, 1)):
-        copy_ = copy.deepcopy(agent)
-        params = [p for ps in copy_.trainable_groups().values() for p in ps]
-        count: list[int] = []
-
-        class Counting(torch.optim.Adam):
-            def step(self, closure=None, count=count):
-                count.append(1)
-                return super().step(closure)
-
         config = tiny_config(num_minibatches=4, update_epochs=2, max_kl=max_kl)
-        stats = ppo_update(copy_, Counting(params, lr=1e-2), params, rollout, adv, ret, config,
-                           np.random.default_rng(0))
-        assert len(count) == expected_steps
+        steps, stats = optimizer_steps(agent, rollout, adv, ret, config, lr=1e-2)
+        assert steps == expected_steps
         assert stats["kl"] >= 0
 
 
