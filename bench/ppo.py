@@ -39,7 +39,9 @@ VLM_ENV = "MiniGrid-Empty-5x5-v0"
 def cnn_config(steps: int):
     from vlmagent.ppo.config import preset
 
-    return replace(preset("default", "cnn"), total_steps=steps, num_envs=4, num_steps=128, seed=1)
+    # No closing held-out comparison: the CleanRL loop has none, and it is not PPO time.
+    return replace(preset("default", "cnn"), total_steps=steps, num_envs=4, num_steps=128, seed=1,
+                   final_eval_episodes=0)
 
 
 def ours(steps: int, image_size: int) -> float:
@@ -161,7 +163,7 @@ def vlm_child(model_dir: str, scoring: str, steps: int) -> dict:
                        scoring=scoring, lora_r=8)
     load_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     config = replace(preset("default", "vlm"), num_envs=2, num_steps=8, total_steps=steps,
-                     num_minibatches=2, grad_accum=2, seed=0)
+                     num_minibatches=2, grad_accum=2, seed=0, final_eval_episodes=0)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         train(agent, VLM_ENV, config, Path(tmp) / "run", env_options={"image_size": 32})
