@@ -205,6 +205,10 @@ def test_eval_bad_checkpoints(vlm_run, tmp_path) -> None:
         (["--env", "nope"], "unknown env"),
         (["--agent", "cnn", "--total-steps", "4"], "less than one update"),
         (["--agent", "cnn", "--lr", "-1"], "lr"),
+        (["--agent", "cnn", "--lr", "nan"], "lr must be a finite number"),
+        (["--value-lr", "inf"], "value_lr must be a finite number"),
+        (["--lora-alpha", "nan"], "lora_alpha must be a positive number"),
+        (["--lora-dropout", "1.5"], "lora_dropout must be in [0, 1)"),
     ],
 )
 def test_train_bad_inputs(args, needle, tmp_path) -> None:

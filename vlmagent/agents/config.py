@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
+from vlmagent.errors import VlmAgentError
 from vlmagent.prompts import DEFAULT_ACTION_TEMPLATE, DEFAULT_STATE_TEMPLATE
 
 #: The paper's model (``--model HuggingFaceM4/idefics-9b-instruct``).
@@ -55,6 +57,12 @@ class VLMConfig:
     detach_value: bool = False
     """Train the value head on a detached hidden state, so the value loss does not move
     the LoRA adapters (only the policy loss does)."""
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(float(self.lora_alpha)) or self.lora_alpha <= 0:
+            raise VlmAgentError(f"lora_alpha must be a positive number, not {self.lora_alpha}")
+        if not 0 <= float(self.lora_dropout) < 1:
+            raise VlmAgentError(f"lora_dropout must be in [0, 1), not {self.lora_dropout}")
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> VLMConfig:

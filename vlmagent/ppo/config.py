@@ -9,6 +9,7 @@ processes, CleanRL's ``global_step``.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -97,6 +98,10 @@ class PPOConfig:
     """Save ``checkpoints/step-N/`` every this many steps (0: only the final one)."""
 
     def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, float) and not math.isfinite(value):
+                raise VlmAgentError(f"{f.name} must be a finite number, not {value}")
         positive = (
             "total_steps",
             "num_envs",
