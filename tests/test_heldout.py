@@ -71,8 +71,8 @@ def test_final_vs_start_pairs_the_same_episodes_and_caches_the_baseline(tiny_ide
     assert held.line.startswith(f"final policy {held.final.mean_return:.2f} vs zero-shot ")
     assert held.line.endswith(f"on 4 held-out episodes ({diffs.mean():+.2f})")
 
-    # The baseline does not depend on the adapters: a differently trained agent (other
-    # LoRA rank too) reuses it from the cache.
+    # The baseline does not depend on the adapters: another agent of the same model, with
+    # other adapter weights and another LoRA rank in its config, reuses it from the cache.
     other = vlm(tiny_idefics_dir)
     other.cfg.lora_r = 8
     again = final_vs_start(other, ENV, episodes=4, seed=3, env_options=OPTIONS)

@@ -43,9 +43,10 @@ def loaded(tiny_model_dir):
     return get
 
 
-def scorer(lm, mode="prefix", norm="sum", **prompt_kw) -> ActionScorer:
+def scorer(lm, mode="prefix", norm="sum", value_input="last", **prompt_kw) -> ActionScorer:
     pb = PromptBuilder(lm.processor, lm.family, **prompt_kw)
-    return ActionScorer(lm.model, lm.processor, lm.family, pb, mode=mode, action_norm=norm)
+    return ActionScorer(lm.model, lm.processor, lm.family, pb, mode=mode, action_norm=norm,
+                        value_input=value_input)
 
 
 def direct_loglik(lm, prompt_text: str, add_special: bool, action: str, image) -> float:
@@ -98,6 +99,25 @@ def test_prefix_equals_full_equals_teacher_forcing(loaded, family):
             want = direct_loglik(lm, prompts[a].text, prompts[a].add_special_tokens, action,
                                  imgs[b])
             assert abs(float(ref.log_likelihoods[b, a]) - want) < 1e-5, (b, action)
+
+
+@pytest.mark.parametrize("family", FAMILIES, ids=FAMILIES)
+def test_value_inputs_agree_between_prefix_and_full_scoring(loaded, family):
+    """``mean`` / ``last+mean`` value features: the packed prefix path equals the
+    one-forward-per-action reference; ``last+mean`` is ``last`` then ``mean``."""
+    lm = loaded(family)
+    imgs = images()
+    out = {}
+    with torch.no_grad():
+        for vi in ("last", "mean", "last+mean"):
+            fast = scorer(lm, "prefix", value_input=vi).score(imgs, TEXTS, ACTIONS)
+            ref = scorer(lm, "full", value_input=vi).score(imgs, TEXTS, ACTIONS)
+            torch.testing.assert_close(fast.value_hidden, ref.value_hidden, atol=1e-5, rtol=0)
+            out[vi] = fast.value_hidden
+    hidden = out["last"].shape[1]
+    assert out["last+mean"].shape == (2, 2 * hidden)
+    torch.testing.assert_close(out["last+mean"], torch.cat([out["last"], out["mean"]], -1))
+    assert not torch.allclose(out["mean"], out["last"], atol=1e-3)
 
 
 @pytest.mark.parametrize("family", [f for f in FAMILIES if f != "llama"],
@@ -197,6 +217,8 @@ def test_bad_options_are_user_errors(loaded):
         ActionScorer(lm.model, lm.processor, lm.family, pb, mode="fast")
     with pytest.raises(VlmAgentError, match="norm"):
         ActionScorer(lm.model, lm.processor, lm.family, pb, action_norm="mean")
+    with pytest.raises(VlmAgentError, match="value input"):
+        ActionScorer(lm.model, lm.processor, lm.family, pb, value_input="first")
     with pytest.raises(VlmAgentError, match="placeholder"):
         PromptBuilder(lm.processor, lm.family, action_template="no placeholder")
 

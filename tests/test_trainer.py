@@ -190,15 +190,18 @@ def run_update(agent, rollout, adv, ret, config):
     return params_of(agent)
 
 
-def test_grad_accum_averages_minibatch_gradients_into_one_step():
+@pytest.mark.parametrize("scope", ["minibatch", "batch"])
+def test_grad_accum_averages_minibatch_gradients_into_one_step(scope):
     """grad_accum=2 over 2 minibatches: ONE optimizer step with the mean of the two
-    minibatch gradients (advantages normalized per minibatch), checked against the loss
-    pieces computed by hand."""
+    minibatch gradients, checked against the loss pieces computed by hand. Advantages are
+    normalized per minibatch (CleanRL) or, with norm_adv_scope="batch", once over the
+    rollout's real transitions."""
     from vlmagent.ppo.loss import entropy_loss, normalize_advantages, policy_loss, value_loss
 
     agent = cnn_agent("frozenlake")
     rollout, adv, ret = frozenlake_rollout(agent)
-    config = tiny_config(num_minibatches=2, update_epochs=1, grad_accum=2, max_grad_norm=1e9)
+    config = tiny_config(num_minibatches=2, update_epochs=1, grad_accum=2, max_grad_norm=1e9,
+                         norm_adv_scope=scope)
     params = [p for ps in agent.trainable_groups().values() for p in ps]
     steps, seen = [], []
 
@@ -214,44 +217,6 @@ def test_grad_accum_averages_minibatch_gradients_into_one_step():
     assert len(steps) == 1
 
     # The reference: the same permutation, each minibatch's loss, gradients averaged.
-    valid = np.flatnonzero(rollout.valid.reshape(-1).numpy())
-    perm = np.random.default_rng(0).permutation(valid)
-    ref_params = [p for ps in ref_agent.trainable_groups().values() for p in ps]
-    grads = []
-    for mb in np.array_split(perm, 2):
-        ref_agent.zero_grad()
-        lp, en, v = ref_agent.evaluate_actions(rollout.flat_obs(mb), rollout.actions.reshape(-1)[mb])
-        pg = policy_loss(lp, rollout.logprobs.reshape(-1)[mb],
-                         normalize_advantages(adv.reshape(-1)[mb]), config.clip_coef)
-        vl = value_loss(v, rollout.values.reshape(-1)[mb], ret.reshape(-1)[mb], config.clip_coef,
-                        config.clip_vloss)
-        (pg.pg_loss - config.ent_coef * entropy_loss(en) + config.vf_coef * vl).backward()
-        grads.append(torch.cat([p.grad.reshape(-1) for p in ref_params]))
-    assert torch.allclose(seen[0], (grads[0] + grads[1]) / 2, atol=1e-6)
-
-
-@pytest.mark.parametrize("scope", ["batch", "minibatch"])
-def test_advantages_are_normalized_over_the_scope_asked_for(scope):
-    """norm_adv_scope="batch": advantages normalized once over the rollout's real
-    transitions; "minibatch": per minibatch (CleanRL). One optimizer step over two
-    minibatches, checked against the loss computed by hand."""
-    from vlmagent.ppo.loss import entropy_loss, normalize_advantages, policy_loss, value_loss
-
-    agent = cnn_agent("frozenlake")
-    rollout, adv, ret = frozenlake_rollout(agent)
-    config = tiny_config(num_minibatches=2, update_epochs=1, grad_accum=2, max_grad_norm=1e9,
-                         norm_adv_scope=scope)
-    params = [p for ps in agent.trainable_groups().values() for p in ps]
-    seen = []
-
-    class Spy(torch.optim.SGD):
-        def step(self, closure=None):
-            seen.append(torch.cat([p.grad.reshape(-1) for p in params]).clone())
-            return super().step(closure)
-
-    ref_agent = copy.deepcopy(agent)
-    ppo_update(agent, Spy(params, lr=0.0), params, rollout, adv, ret, config,
-               np.random.default_rng(0))
     valid = np.flatnonzero(rollout.valid.reshape(-1).numpy())
     flat_adv = adv.reshape(-1).clone()
     if scope == "batch":

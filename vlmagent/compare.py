@@ -694,14 +694,15 @@ def compare(paths: Sequence[Path | str], out_png: Path | str | None = None, *, s
     groups = group_runs(load_runs(paths), smooth=smooth, final_window=final_window,
                         source=source)
     rows = summary_table(groups)
-    found = _clean_floats(findings(groups))
+    from vlmagent.fileio import json_safe, write_json_atomic, write_text_atomic
+
+    paired = findings(groups)
+    found = json_safe(paired)
     png = str(plot(groups, out_png)) if out_png is not None else None
     if out_png is not None:
-        from vlmagent.fileio import write_json_atomic, write_text_atomic
-
         folder = Path(out_png).parent
         write_json_atomic(folder / "findings.json", found)
-        write_text_atomic(folder / "findings.md", findings_markdown(findings(groups)))
+        write_text_atomic(folder / "findings.md", findings_markdown(paired))
     envs: dict[str, dict[str, Any]] = {}
     for group, row in zip(groups, rows, strict=True):
         entry: dict[str, Any] = {
@@ -725,13 +726,3 @@ def compare(paths: Sequence[Path | str], out_png: Path | str | None = None, *, s
         "envs": envs,
     }
 
-
-def _clean_floats(value: Any) -> Any:
-    """JSON-safe copy: non-finite floats become None."""
-    if isinstance(value, dict):
-        return {k: _clean_floats(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_clean_floats(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -28,3 +29,17 @@ def write_text_atomic(path: Path, text: str) -> None:
 def write_json_atomic(path: Path, data: Any) -> None:
     """``data`` as indented JSON, atomically (see :func:`write_text_atomic`)."""
     write_text_atomic(path, json.dumps(data, indent=2) + "\n")
+
+
+def json_safe(value: Any) -> Any:
+    """A copy that ``json.dumps(..., allow_nan=False)`` accepts: NaN/inf become null, numpy
+    and 0-dim torch scalars become Python numbers, tuples become lists."""
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if getattr(value, "shape", None) == () and callable(getattr(value, "item", None)):
+        value = value.item()  # numpy scalar or 0-dim tensor
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value

@@ -114,8 +114,9 @@ def run_cell(
             config = runs.ppo_config(
                 cell.agent, preset, {"total_steps": total_steps, "seed": cell.seed}
             )
-            options = runs.agent_options(cell.agent, preset, vlm_opts) if cell.agent == "vlm" \
-                else {}
+            options = {}
+            if cell.agent == "vlm":
+                options = runs.agent_options(cell.agent, preset, vlm_opts)
             result = runs.start_training(
                 cell.agent,
                 cell.env,

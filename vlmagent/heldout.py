@@ -24,7 +24,7 @@ from vlmagent.evaluate import EpisodeStats, evaluate
 from vlmagent.stats import PairedDiff, format_diff, paired_diff
 
 #: Settings of a VLM agent that do not change its starting policy (LoRA starts at zero).
-_NOT_IN_START = ("lora_r", "lora_alpha", "lora_dropout", "lora_targets", "value_hidden",
+_NOT_IN_START = ("lora_r", "lora_alpha", "lora_dropout", "lora_targets", "value_input",
                  "detach_value", "device")
 
 

@@ -179,12 +179,12 @@ PRESETS: dict[str, dict[str, PPOConfig]] = {
         # the run is 100x shorter and the value head starts from scratch. At lr 2e-4 the
         # policy hardly moved (approx KL ~1e-5 per update); 1e-3 gives ~1e-4..1e-3 and,
         # on FrozenLake at 8k steps, 0.70 vs 0.65 (40 eval episodes).
-        # Also (issue 11, measured with bench/learning.py on 100 paired episodes): each
-        # group's gradient clipped on its own (the value head's gradient set the global
-        # clip and shrank LoRA's step to 0.24-0.66), Adam eps 1e-8 (1e-5 was above ~70% of
-        # LoRA-B's gradient entries), a small entropy bonus, and the value head on a
-        # detached hidden state (AGENT_PRESETS): on GoToRedBallGrey at 8k steps the old
-        # preset lost 0.070 against zero-shot (t -2.0), this one +0.008 (t 0.2).
+        # Also each group's gradient clipped on its own (issue 11's diagnostics: the value
+        # head's gradient set the global clip), Adam eps 1e-8 (1e-5 was above most of
+        # LoRA-B's gradient entries there), a small entropy bonus, and the value head on a
+        # detached hidden state (AGENT_PRESETS). bench/learning.py, 100 paired episodes,
+        # GoToRedBallGrey at 8k steps: the old preset lost 0.070 against zero-shot
+        # (t -2.0), this one +0.008 (t 0.2).
         "default": dataclasses.replace(
             _PAPER,
             total_steps=4096,

@@ -66,7 +66,7 @@ from vlmagent import __version__
 from vlmagent.agents.base import Agent
 from vlmagent.checkpoint import latest_checkpoint, rebuild_agent, save_checkpoint
 from vlmagent.errors import VlmAgentError
-from vlmagent.fileio import write_text_atomic
+from vlmagent.fileio import json_safe, write_text_atomic
 from vlmagent.ppo.config import PPOConfig
 from vlmagent.ppo.gae import compute_gae
 from vlmagent.ppo.loss import (
@@ -180,21 +180,6 @@ def _load_rank_state(
     _set_numpy_rng_state(state["numpy_rng"])
     random.setstate(state["python_rng"])
     perm_rng.bit_generator.state = state["perm_rng"]
-
-
-def _clean(value: Any) -> Any:
-    """JSON-safe: NaN/inf become null, numpy/torch scalars become Python numbers."""
-    if isinstance(value, dict):
-        return {k: _clean(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_clean(v) for v in value]
-    if isinstance(value, torch.Tensor):
-        value = value.item()
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def _truncate_jsonl(path: Path, max_step: int) -> None:
@@ -328,15 +313,16 @@ def ppo_update(
                 optimizer.zero_grad(set_to_none=True)
             for mb_inds in group:
                 n = len(mb_inds)
-                newlogprob, entropy, newvalue, new_all = agent.evaluate_full(
-                    rollout.flat_obs(mb_inds), b_actions[mb_inds]
-                ) if n else (None, None, None, None)
                 kl = torch.zeros((), device=device)
-                if n and b_old_all is not None:
-                    kl = exact_kl(b_old_all[mb_inds], new_all)
+                if n:
+                    newlogprob, entropy, newvalue, new_all = agent.evaluate_full(
+                        rollout.flat_obs(mb_inds), b_actions[mb_inds]
+                    )
+                    if b_old_all is not None:
+                        kl = exact_kl(b_old_all[mb_inds], new_all)
                 if config.max_kl is not None:
                     # Every rank decides together (no rank may skip a collective).
-                    over = float(n > 0 and float(kl.detach()) > config.max_kl)
+                    over = float(float(kl.detach()) > config.max_kl)
                     if float(_all_reduce_sum(torch.tensor([over]), world)[0]) > 0:
                         stopped = True
                         break
@@ -445,7 +431,7 @@ def _final_vs_start(agent: Agent, env_name: str, config: PPOConfig,
                           seed=config.eval_seed, greedy=config.eval_greedy,
                           env_options=env_options)
     agent.train()
-    row = _clean({"eval_seed": config.eval_seed, "greedy": config.eval_greedy,
+    row = json_safe({"eval_seed": config.eval_seed, "greedy": config.eval_greedy,
                   **held.to_dict()})
     write_text_atomic(out_dir / "heldout.json", json.dumps(row, indent=2) + "\n")
     return row
@@ -639,7 +625,8 @@ def train_loop(
             "package_version": __version__,
             "torch_version": torch.__version__,
         }
-        write_text_atomic(out_dir / "config.json", json.dumps(_clean(run_config), indent=2) + "\n")
+        write_text_atomic(out_dir / "config.json",
+                          json.dumps(json_safe(run_config), indent=2) + "\n")
         _truncate_jsonl(metrics_path, global_step)
         _truncate_jsonl(eval_path, global_step)
         if tensorboard:
@@ -721,7 +708,7 @@ def train_loop(
                 "value_lr": value_lr_now,
                 "sps": int((global_step - start_step) / elapsed),
             }
-            metrics = _clean(metrics)
+            metrics = json_safe(metrics)
             if is_main:
                 with metrics_path.open("a") as fh:
                     fh.write(json.dumps(metrics) + "\n")
@@ -746,7 +733,7 @@ def train_loop(
                     agent.train()
                     with eval_path.open("a") as fh:
                         fh.write(
-                            json.dumps(_clean({"global_step": global_step, **stats.to_dict()}))
+                            json.dumps(json_safe({"global_step": global_step, **stats.to_dict()}))
                             + "\n"
                         )
                     if writer is not None:
