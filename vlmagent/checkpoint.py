@@ -31,6 +31,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from safetensors import SafetensorError
+
 from vlmagent import __version__
 from vlmagent.errors import VlmAgentError
 
@@ -204,15 +206,29 @@ def _agent_class(kind: str) -> Any:
 
 
 def rebuild_agent(directory: Path | Checkpoint) -> Any:
-    """Rebuild the agent a checkpoint was saved from, with its trained weights.
-
-    Agent classes with a ``from_description(dict)`` constructor rebuild from the saved
-    description alone; the others go through :func:`vlmagent.agents.make_agent` with
-    the checkpoint's env and env options, and as options the description's ``config``
-    dict if it has one, else its other keys.
-    """
+    """Rebuild the agent a checkpoint was saved from, with its trained weights."""
     ckpt = directory if isinstance(directory, Checkpoint) else load_checkpoint(directory)
-    description = ckpt.agent_description
+    agent = agent_from_description(ckpt.agent_description, ckpt.info.get("env"),
+                                   ckpt.info.get("env_options"), origin=ckpt.path)
+    try:
+        agent.load_weights(ckpt.path)
+    except (OSError, KeyError, ValueError, TypeError, RuntimeError, SafetensorError) as exc:
+        # SafetensorError: a truncated or damaged weight file.
+        raise VlmAgentError(
+            f"cannot rebuild the agent from {ckpt.path}: {_first_line(exc)}"
+        ) from None
+    return agent
+
+
+def agent_from_description(description: dict[str, Any], env: str | None,
+                           env_options: dict[str, Any] | None, *, origin: Path) -> Any:
+    """A new agent (initial weights) built from ``Agent.describe()`` output.
+
+    Agent classes with a ``from_description(dict)`` constructor rebuild from the
+    description alone; the others go through :func:`vlmagent.agents.make_agent` with the
+    env and env options, and as options the description's ``config`` dict if it has one,
+    else its other keys. ``origin`` names the file or folder in error messages.
+    """
     kind = str(description["kind"])
     cls = _agent_class(kind)
     try:
@@ -228,21 +244,16 @@ def rebuild_agent(directory: Path | Checkpoint) -> Any:
                 options = {
                     k: v for k, v in description.items() if k not in ("kind", "action_names")
                 }
-            agent = make_agent(
-                kind, env=ckpt.info.get("env"), env_options=ckpt.info.get("env_options"), **options
-            )
-        if list(agent.action_names) != list(description["action_names"]):
-            raise VlmAgentError(
-                f"checkpoint {ckpt.path} was trained with actions {description['action_names']}, "
-                f"the rebuilt agent has {agent.action_names}"
-            )
-        agent.load_weights(ckpt.path)
+            agent = make_agent(kind, env=env, env_options=env_options, **options)
     except VlmAgentError:
         raise
     except (OSError, KeyError, ValueError, TypeError, RuntimeError) as exc:
+        raise VlmAgentError(f"cannot rebuild the agent from {origin}: {_first_line(exc)}") from None
+    if list(agent.action_names) != list(description["action_names"]):
         raise VlmAgentError(
-            f"cannot rebuild the agent from {ckpt.path}: {_first_line(exc)}"
-        ) from None
+            f"{origin} was trained with actions {description['action_names']}, "
+            f"the rebuilt agent has {agent.action_names}"
+        )
     return agent
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -40,10 +41,17 @@ def user_errors(fn: F) -> F:
         try:
             return fn(*args, **kwargs)
         except VlmAgentError as e:
+            if _debug():
+                raise
             typer.echo(f"error: {e}", err=True)
             raise typer.Exit(2) from None
 
     return wrapper  # type: ignore[return-value]
+
+
+def _debug() -> bool:
+    """``--debug`` or ``VLMAGENT_DEBUG=1``: user errors show their traceback too."""
+    return os.environ.get("VLMAGENT_DEBUG", "").strip().lower() in ("1", "true", "yes")
 
 
 def _console():
@@ -65,12 +73,18 @@ def root(
     version: Annotated[
         bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version.")
     ] = False,
+    debug: Annotated[
+        bool, typer.Option("--debug", help="Show tracebacks, also of user errors "
+                           "(or set VLMAGENT_DEBUG=1).")
+    ] = False,
 ) -> None:
     """Train vision-language models as PPO policies in image+text gridworlds.
 
     Every state is an RGB image plus an English description; a VLM scores one prompt per
     action and the softmax over their log-likelihoods is the policy (Bonetta et al., 2024).
     """
+    if debug:
+        os.environ["VLMAGENT_DEBUG"] = "1"
 
 
 # ------------------------------------------------------------------ shared options

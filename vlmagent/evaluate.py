@@ -27,6 +27,13 @@ def eval_seeds(seed: int, episodes: int) -> list[int]:
     return [EVAL_SEED_BASE + 1000 * int(seed) + i for i in range(int(episodes))]
 
 
+def success_rate(returns: Any) -> float:
+    """The project's one definition of success: a positive return (every env here pays
+    only on success). NaN for no episodes."""
+    returns = np.asarray(returns, dtype=np.float64)
+    return float((returns > 0).mean()) if returns.size else float("nan")
+
+
 @dataclass
 class EpisodeStats:
     """Per-episode results of an evaluation and their summary."""
@@ -49,8 +56,8 @@ class EpisodeStats:
 
     @property
     def success_rate(self) -> float:
-        """Fraction of episodes with a positive return (every env here rewards only success)."""
-        return float(np.mean([r > 0 for r in self.returns])) if self.returns else float("nan")
+        """Fraction of successful episodes (:func:`success_rate`)."""
+        return success_rate(self.returns)
 
     @property
     def mean_length(self) -> float:
@@ -149,7 +156,3 @@ def evaluate(
     order = range(episodes)
     return EpisodeStats([returns[i] for i in order], [lengths[i] for i in order], seeds)
 
-
-def summary_row(stats: EpisodeStats, **extra: Any) -> dict[str, Any]:
-    """The JSON object zeroshot and eval print: ``extra`` (env, agent, model, ...) + stats."""
-    return {**extra, **stats.to_dict()}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -9,21 +10,37 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from vlmagent.errors import VlmAgentError
+
 
 def write_text_atomic(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` via a temp file in the same folder, fsync, then rename."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    except OSError as exc:
+        raise write_error(exc, path) from None
     try:
         with os.fdopen(fd, "w") as f:
             f.write(text)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(exc, OSError):
+            raise write_error(exc, path) from None
         raise
+
+
+def write_error(exc: OSError, path: Path) -> VlmAgentError:
+    """The one-line error for a failed write of ``path`` (nothing half-written is left)."""
+    if exc.errno == errno.ENOSPC:
+        return VlmAgentError(f"no space left on device while writing {path}")
+    if isinstance(exc, (NotADirectoryError, FileExistsError)):
+        return VlmAgentError(f"cannot write {path}: a file is in the way of its folder")
+    return VlmAgentError(f"cannot write {path}: {exc.strerror or exc}")
 
 
 def write_json_atomic(path: Path, data: Any) -> None:

@@ -13,6 +13,7 @@ from typing import Any
 
 from vlmagent.errors import VlmAgentError
 from vlmagent.evaluate import EpisodeStats
+from vlmagent.provenance import provenance
 
 
 def fresh_run_dir(root: Path, stem: str) -> Path:
@@ -115,6 +116,7 @@ def result_row(
         "greedy": greedy,
         **extra,
         **stats.to_dict(),
+        "provenance": provenance(),
     }
 
 

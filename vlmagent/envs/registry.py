@@ -60,6 +60,10 @@ ENVS: dict[str, EnvSpec] = {
 ENV_OPTIONS = ("image_size", "fov", "actions", "size", "max_steps")
 
 
+#: Observation sides accepted (pixels): every VLM resizes to well under the maximum, and a
+#: 5000-pixel frame made each env step take seconds.
+MIN_IMAGE_SIZE, MAX_IMAGE_SIZE = 8, 1024
+
 def env_names() -> list[str]:
     """Short names of the registered environments."""
     return list(ENVS)
@@ -123,8 +127,10 @@ def make_env(
         size: FrozenLake only: side of the map.
         max_steps: episode step limit; default 100 for FrozenLake, the env's own for MiniGrid.
     """
-    if image_size < 8:
-        raise VlmAgentError(f"image size must be at least 8 pixels, not {image_size}")
+    if not MIN_IMAGE_SIZE <= image_size <= MAX_IMAGE_SIZE:
+        raise VlmAgentError(
+            f"image size must be {MIN_IMAGE_SIZE} to {MAX_IMAGE_SIZE} pixels, not {image_size}"
+        )
     base_id, _canon = resolve(name)
     if base_id is None:
         if size < 2:

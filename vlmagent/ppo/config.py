@@ -113,11 +113,18 @@ class PPOConfig:
         for name in positive:
             if int(getattr(self, name)) < 1:
                 raise VlmAgentError(f"{name} must be at least 1, not {getattr(self, name)}")
-        for name in ("eval_every", "checkpoint_every", "eval_episodes", "final_eval_episodes"):
+        for name in ("eval_every", "checkpoint_every", "eval_episodes", "final_eval_episodes",
+                     "seed", "eval_seed"):
             if int(getattr(self, name)) < 0:
                 raise VlmAgentError(f"{name} must not be negative, not {getattr(self, name)}")
         if self.eval_every > 0 and self.eval_episodes < 1:
             raise VlmAgentError("eval_episodes must be at least 1 when evaluating (eval_every > 0)")
+        if self.batch_size < 2 * self.num_minibatches:
+            raise VlmAgentError(
+                f"{self.num_minibatches} minibatches of a {self.batch_size}-sample rollout "
+                "leave fewer than 2 samples each (their normalized advantages are 0); "
+                "use fewer --num-minibatches or more --num-envs / --num-steps"
+            )
         if not 0 <= self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
             raise VlmAgentError("gamma and gae_lambda must be in [0, 1]")
         for name in ("clip_coef", "lr", "value_lr", "max_grad_norm"):

@@ -39,12 +39,6 @@ class Episode:
     ret: float
     length: int
 
-    @property
-    def success(self) -> bool:
-        # The project's definition: any positive return (MiniGrid and FrozenLake only
-        # pay on success).
-        return self.ret > 0
-
 
 def _fingerprint(obs: dict[str, Any]) -> str:
     h = hashlib.sha1()

@@ -1,8 +1,9 @@
 """The PPO training loop, for every agent behind the :class:`~vlmagent.agents.base.Agent`
 interface (it never looks at the agent's type).
 
-Read :func:`train_loop` top to bottom like CleanRL's ``ppo.py``: rollout, GAE, epochs x
-minibatches, metrics, evaluation, checkpoints. Deviations from vanilla PPO (and from
+:func:`ppo_iteration` is one PPO iteration as in CleanRL's ``ppo.py`` (rollout, GAE,
+epochs x minibatches of the clipped loss in :func:`ppo_update`); :func:`train_loop` runs
+it with metrics, evaluation and checkpoints around it. Deviations from vanilla PPO (and from
 CleanRL):
 
 1. **Truncation** (a time limit) ends the return like termination by default
@@ -33,9 +34,12 @@ CleanRL):
 7. **Exact resume**: checkpoints carry optimizer/scheduler state, every RNG state and the
    envs' replay state (:class:`~vlmagent.ppo.rollout.EnvRunner`), so on the CPU a
    resumed run writes the same ``metrics.jsonl`` lines (``sps`` aside) as one that was
-   never stopped. Ctrl-C (KeyboardInterrupt) rolls the agent and optimizer back to the
-   last finished update, saves ``checkpoints/step-N/`` and returns status
-   ``"interrupted"``.
+   never stopped. Stopping: Ctrl-C or SIGTERM (or ``on_update`` raising
+   KeyboardInterrupt) sets a flag that the loop reads between updates; the run saves the
+   update it just finished as ``checkpoints/step-N/`` and returns ``"interrupted"`` (the
+   CLI exits 130). A second signal stops at once, keeping the last checkpoint. The files
+   and checkpoints are written by :mod:`vlmagent.ppo.runio`, which also holds the run
+   folder's lock (one writer at a time).
 
 8. **A KL trust region** on the full action distribution: ``kl_coef`` adds
    ``kl_coef * KL(rollout policy || current policy)`` to the loss, and ``max_kl`` stops
@@ -49,12 +53,13 @@ PLATFORM.md); rollouts run under ``torch.no_grad`` via ``agent.act``.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import math
 import random
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -64,8 +69,9 @@ import torch
 
 from vlmagent import __version__
 from vlmagent.agents.base import Agent
-from vlmagent.checkpoint import latest_checkpoint, rebuild_agent, save_checkpoint
+from vlmagent.checkpoint import agent_from_description, latest_checkpoint, rebuild_agent
 from vlmagent.errors import VlmAgentError
+from vlmagent.evaluate import success_rate
 from vlmagent.fileio import json_safe, write_text_atomic
 from vlmagent.ppo.config import PPOConfig
 from vlmagent.ppo.gae import compute_gae
@@ -77,8 +83,8 @@ from vlmagent.ppo.loss import (
     value_loss,
 )
 from vlmagent.ppo.rollout import EnvRunner, Rollout, collect_rollout
+from vlmagent.ppo.runio import STATE_VERSION, Checkpoints, RunLock, RunWriter, StopSignals
 
-STATE_VERSION = 1
 #: metrics.jsonl keys that depend on wall-clock time (differ between identical runs).
 TIMING_KEYS = ("sps",)
 #: TensorBoard tags, CleanRL's names.
@@ -182,29 +188,6 @@ def _load_rank_state(
     perm_rng.bit_generator.state = state["perm_rng"]
 
 
-def _truncate_jsonl(path: Path, max_step: int) -> None:
-    """Drop the lines written after ``max_step`` (a resumed run rewrites them)."""
-    if not path.exists():
-        return
-    kept = [
-        line
-        for line in path.read_text().splitlines()
-        if line.strip() and json.loads(line).get("global_step", 0) <= max_step
-    ]
-    write_text_atomic(path, "".join(line + "\n" for line in kept))
-
-
-def _to_cpu(obj: Any) -> Any:
-    """A copy of nested containers with every tensor copied to the CPU."""
-    if isinstance(obj, torch.Tensor):
-        return obj.detach().to("cpu", copy=True)
-    if isinstance(obj, dict):
-        return {k: _to_cpu(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return type(obj)(_to_cpu(v) for v in obj)
-    return copy.deepcopy(obj)
-
-
 # --------------------------------------------------------------------------- update
 
 
@@ -254,12 +237,25 @@ def _sync_gradients(params: list[torch.nn.Parameter], n_local: int, world: int) 
 
 
 def _all_reduce_sum(values: torch.Tensor, world: int) -> torch.Tensor:
-    if world > 1:
-        import torch.distributed as dist
+    """Sum a small CPU tensor over processes (through the GPU when the backend is NCCL,
+    which reduces CUDA tensors only); returned on the CPU."""
+    if world == 1:
+        return values
+    import torch.distributed as dist
 
-        values = values.clone()
-        dist.all_reduce(values)
-    return values
+    device = (torch.device("cuda", torch.cuda.current_device())
+              if dist.get_backend() == "nccl" else torch.device("cpu"))
+    values = values.to(device, copy=True)
+    dist.all_reduce(values)
+    return values.cpu()
+
+
+class NonFiniteUpdate(Exception):
+    """A minibatch's loss or gradient was NaN/inf; its step was not taken."""
+
+    def __init__(self, grad_norm: float) -> None:
+        super().__init__(f"gradient norm {grad_norm}")
+        self.grad_norm = grad_norm
 
 
 def ppo_update(
@@ -361,6 +357,8 @@ def ppo_update(
                     grad_norm = torch.linalg.vector_norm(torch.stack(norms))
                 else:
                     grad_norm = torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
+                if not torch.isfinite(grad_norm):  # the same on every rank (synced)
+                    raise NonFiniteUpdate(float(grad_norm))
                 grad_norms.append(float(grad_norm))
                 optimizer.step()
         if config.target_kl is not None:
@@ -398,7 +396,7 @@ def _episode_stats(episodes: list[tuple[float, int]]) -> dict[str, float]:
     return {
         "mean_return": float(rets.mean()),
         "std_return": float(rets.std()),
-        "success_rate": float((rets > 0).mean()),
+        "success_rate": success_rate(rets),
         "mean_length": float(lens.mean()),
     }
 
@@ -463,24 +461,48 @@ def train(
     """
     out_dir = Path(out_dir)
     acc = accelerator if accelerator is not None else make_accelerator()
-    taken = (out_dir / "config.json").exists()
-    # Every process looks before the main one writes config.json.
-    acc.wait_for_everyone()
-    if taken:
-        raise VlmAgentError(
-            f"{out_dir} already holds a training run; resume it with --resume {out_dir} "
-            "or pick another --out"
+    with _locked(out_dir, acc):
+        taken = (out_dir / "config.json").exists()
+        # Every process looks before the main one writes config.json.
+        acc.wait_for_everyone()
+        if taken:
+            raise VlmAgentError(
+                f"{out_dir} already holds a training run; resume it with --resume {out_dir} "
+                "or pick another --out"
+            )
+        return train_loop(
+            agent,
+            env_name,
+            config,
+            out_dir,
+            env_options=dict(env_options or {}),
+            on_update=on_update,
+            tensorboard=tensorboard,
+            accelerator=acc,
         )
-    return train_loop(
-        agent,
-        env_name,
-        config,
-        out_dir,
-        env_options=dict(env_options or {}),
-        on_update=on_update,
-        tensorboard=tensorboard,
-        accelerator=acc,
-    )
+
+
+@contextlib.contextmanager
+def _locked(run_dir: Path, acc: Any) -> Iterator[None]:
+    """Hold the run folder's lock (main process) for the block; every process learns
+    whether the main one got it."""
+    lock = RunLock(run_dir)
+    error = None
+    if acc.is_main_process:
+        try:
+            lock.acquire()
+        except VlmAgentError as exc:
+            error = str(exc)
+    if acc.num_processes > 1:
+        from accelerate.utils import broadcast_object_list
+
+        error = broadcast_object_list([error])[0]
+    if error:
+        raise VlmAgentError(error)
+    try:
+        yield
+    finally:
+        lock.release()
 
 
 def resume(
@@ -497,13 +519,16 @@ def resume(
     when ``anneal_lr`` is on.
     """
     run_dir = Path(run_dir)
-    ckpt = latest_checkpoint(run_dir)
-    # DIR may be the run directory or one of its checkpoints (step-N/ or final/).
-    run_root = run_dir
-    if not (run_dir / "config.json").is_file():
-        run_root = (
-            ckpt.path.parent.parent if ckpt.path.parent.name == "checkpoints" else ckpt.path.parent
-        )
+    if (run_dir / "config.json").is_file() and not _any_checkpoint(run_dir):
+        # Stopped before its first checkpoint: start again from step 0, same settings.
+        ckpt, run_root = None, run_dir
+    else:
+        ckpt = latest_checkpoint(run_dir)
+        # DIR may be the run directory or one of its checkpoints (step-N/ or final/).
+        run_root = run_dir
+        if not (run_dir / "config.json").is_file():
+            run_root = (ckpt.path.parent.parent if ckpt.path.parent.name == "checkpoints"
+                        else ckpt.path.parent)
     config_path = run_root / "config.json"
     if not config_path.is_file():
         raise VlmAgentError(f"{run_root} has no config.json; is it a training run directory?")
@@ -514,18 +539,57 @@ def resume(
         raise VlmAgentError(f"{config_path} is malformed: {exc}") from None
     if total_steps is not None:
         config = replace(config, total_steps=int(total_steps))
-    agent = rebuild_agent(ckpt)
-    return train_loop(
-        agent,
-        run_config["env"],
-        config,
-        run_root,
-        env_options=dict(run_config.get("env_options") or {}),
-        on_update=on_update,
-        tensorboard=tensorboard,
-        accelerator=accelerator,
-        resume_state=ckpt.trainer_state(),
-    )
+    env_options = dict(run_config.get("env_options") or {})
+    if ckpt is None:
+        seed_everything(config.seed)  # the initial weights of the run as first started
+        agent = agent_from_description(run_config["agent"], run_config["env"], env_options,
+                                       origin=config_path)
+        resume_state = None
+    else:
+        agent = rebuild_agent(ckpt)
+        resume_state = ckpt.trainer_state()
+    acc = accelerator if accelerator is not None else make_accelerator()
+    with _locked(run_root, acc):
+        return train_loop(
+            agent,
+            run_config["env"],
+            config,
+            run_root,
+            env_options=env_options,
+            on_update=on_update,
+            tensorboard=tensorboard,
+            accelerator=acc,
+            resume_state=resume_state,
+        )
+
+
+def _any_checkpoint(run_dir: Path) -> bool:
+    from vlmagent.checkpoint import INFO_FILE
+
+    return (run_dir / "final" / INFO_FILE).is_file() or any(
+        (run_dir / "checkpoints").glob(f"step-*/{INFO_FILE}"))
+
+
+
+def ppo_iteration(
+    agent: Agent,
+    runner: EnvRunner,
+    optimizer: torch.optim.Optimizer | None,
+    params: list[torch.nn.Parameter],
+    config: PPOConfig,
+    perm_rng: np.random.Generator,
+    world: int = 1,
+) -> tuple[list[tuple[float, int]], dict[str, float]]:
+    """One PPO iteration: a rollout, GAE, the clipped-surrogate update.
+
+    Returns the episodes that finished during the rollout, as ``(return, length)``, and
+    the update's mean losses and diagnostics.
+    """
+    rollout = collect_rollout(agent, runner, config.num_steps)
+    advantages, returns = rollout_advantages(rollout, config)
+    losses = ppo_update(agent, optimizer, params, rollout, advantages, returns, config,
+                        perm_rng, world)
+    return [(e.ret, e.length) for e in rollout.episodes], losses
 
 
 def train_loop(
@@ -541,8 +605,6 @@ def train_loop(
     resume_state: dict[str, Any] | None = None,
 ) -> TrainResult:
     """The loop behind :func:`train` and :func:`resume`."""
-    from vlmagent.envs import make_vec_env
-
     acc = accelerator if accelerator is not None else make_accelerator()
     rank, world, is_main = acc.process_index, acc.num_processes, acc.is_main_process
     steps_per_update = config.batch_size * world
@@ -553,228 +615,177 @@ def train_loop(
             f"({config.num_envs} envs x {config.num_steps} steps x {world} processes)"
         )
     out_dir = Path(out_dir)
+    optimizer, scheduler, params = _optimizer(agent, config, num_updates, acc.device, world)
+    runner, perm_rng, counters = _start_state(env_name, env_options, config, rank, world,
+                                              optimizer, scheduler, resume_state)
+    counters["update"] = min(counters["update"], num_updates)
+    run_config = {
+        "env": env_name,
+        "env_options": env_options,
+        "agent": agent.describe(),
+        "ppo": config.to_dict(),
+        "seed": config.seed,
+        "world_size": world,
+        "package_version": __version__,
+    }
+    log = RunWriter(out_dir, run_config, start_step=counters["global_step"],
+                    tensorboard=tensorboard, tb_tags=TB_TAGS, enabled=is_main)
+    ckpts = Checkpoints(out_dir, agent, {"env": env_name, "env_options": env_options,
+                                         "world_size": world}, world)
 
-    # ---- agent and optimizer
-    if agent.device != acc.device:
-        agent.to(acc.device)
+    def save(path: Path, gather: bool = True) -> Path:
+        # Every process calls this (the rank states are gathered); the main one writes.
+        ranks = _gather([_rank_state(runner, perm_rng)], world) if gather else [
+            _rank_state(runner, perm_rng)]
+        if is_main:
+            ckpts.save(path, dict(counters), optimizer, scheduler, ranks)
+        if gather:
+            acc.wait_for_everyone()
+        return path
+
+    start_time, start_step = time.time(), counters["global_step"]
+    last_metrics: dict[str, Any] | None = None
+    saved_step = counters["global_step"] if resume_state is not None else None
+    try:
+        with StopSignals(quiet=not is_main) as stop:
+            while counters["update"] < num_updates:
+                lr_now = _group_lr(optimizer, "policy", config.lr)
+                value_lr_now = _group_lr(optimizer, "value", config.value_lr)
+                try:
+                    episodes, losses = ppo_iteration(agent, runner, optimizer, params, config,
+                                                     perm_rng, world)
+                except NonFiniteUpdate as exc:
+                    last = (f"the last checkpoint is step {saved_step}" if saved_step
+                            else "no checkpoint was written")
+                    raise VlmAgentError(
+                        f"update {counters['update'] + 1} produced a non-finite loss or "
+                        f"gradient ({exc.grad_norm}); stopped without saving it ({last}); "
+                        "try a smaller --lr or --max-grad-norm"
+                    ) from None
+                if scheduler is not None:
+                    scheduler.step()
+                prev_step = counters["global_step"]
+                counters["global_step"] += steps_per_update
+                counters["update"] += 1
+                episodes = _gather(episodes, world)
+                counters["episodes"] += len(episodes)
+                elapsed = max(time.time() - start_time, 1e-9)
+                last_metrics = json_safe({
+                    **counters,
+                    **_episode_stats(episodes),
+                    **losses,
+                    "lr": lr_now,
+                    "value_lr": value_lr_now,
+                    "sps": int((counters["global_step"] - start_step) / elapsed),
+                })
+                log.metrics(last_metrics)
+                step = counters["global_step"]
+                if _crossed(step, prev_step, config.eval_every):
+                    if is_main:  # held-out seeds, isolated RNG: training is unaffected
+                        log.evaluation(step, _evaluate(agent, env_name, config, env_options))
+                    acc.wait_for_everyone()
+                if _crossed(step, prev_step, config.checkpoint_every) and (
+                        counters["update"] < num_updates):
+                    saved_step = step
+                    save(ckpts.step_path(step))
+                if is_main and on_update is not None:
+                    try:
+                        on_update({**last_metrics, "total_steps": num_updates * steps_per_update})
+                    except KeyboardInterrupt:  # a callback's way to stop (at this boundary)
+                        stop.request()
+                if stop.agreed(world):
+                    path = ckpts.step_path(step)
+                    if saved_step != step:
+                        save(path)
+                    return TrainResult("interrupted", step, out_dir, path, last_metrics)
+        save(ckpts.final_path)
+        heldout = None
+        if is_main and config.final_eval_episodes > 0:
+            heldout = _final_vs_start(agent, env_name, config, env_options, out_dir)
+        acc.wait_for_everyone()
+        return TrainResult("completed", counters["global_step"], out_dir, ckpts.final_path,
+                           last_metrics, heldout)
+    except KeyboardInterrupt:
+        # A second signal, mid-update: nothing consistent to save; the last checkpoint
+        # (or none: the run restarts from step 0 on --resume) stays as it was.
+        step = saved_step if saved_step is not None else 0
+        path = ckpts.step_path(step) if saved_step is not None else out_dir
+        return TrainResult("interrupted", step, out_dir, path, last_metrics)
+    finally:
+        log.close()
+        runner.envs.close()
+
+
+def _optimizer(agent: Agent, config: PPOConfig, num_updates: int, device: Any, world: int
+               ) -> tuple[torch.optim.Optimizer | None, Any, list[torch.nn.Parameter]]:
+    """Adam over the agent's parameter groups (two learning rates), the linear schedule,
+    and the flat parameter list; parameters broadcast from rank 0."""
+    if agent.device != device:
+        agent.to(device)
     agent.train()
-    groups = agent.trainable_groups()
     lrs = {"policy": config.lr, "value": config.value_lr}
-    param_groups = [
-        {"params": list(ps), "lr": lrs[name], "name": name} for name, ps in groups.items() if ps
-    ]
+    param_groups = [{"params": list(ps), "lr": lrs[name], "name": name}
+                    for name, ps in agent.trainable_groups().items() if ps]
     params = [p for g in param_groups for p in g["params"]]
-    optimizer = torch.optim.Adam(param_groups, eps=config.adam_eps) if params else None
-    scheduler = None
-    if optimizer is not None:
+    if not params:
+        return None, None, params
+    optimizer = torch.optim.Adam(param_groups, eps=config.adam_eps)
 
-        def lr_lambda(k: int) -> float:  # CleanRL's frac = 1 - (update - 1) / num_updates
-            return max(0.0, 1.0 - k / num_updates) if config.anneal_lr else 1.0
+    def lr_lambda(k: int) -> float:  # CleanRL's frac = 1 - (update - 1) / num_updates
+        return max(0.0, 1.0 - k / num_updates) if config.anneal_lr else 1.0
 
-        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda)
-    if world > 1 and params:
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda)
+    if world > 1:
         import torch.distributed as dist
 
         for p in params:
             dist.broadcast(p.data, src=0)
+    return optimizer, scheduler, params
 
-    # ---- envs and RNGs
+
+def _start_state(env_name: str, env_options: dict[str, Any], config: PPOConfig, rank: int,
+                 world: int, optimizer: Any, scheduler: Any,
+                 resume_state: dict[str, Any] | None
+                 ) -> tuple[EnvRunner, np.random.Generator, dict[str, int]]:
+    """This process's envs, RNGs and counters: fresh (seeded) or from a checkpoint."""
+    from vlmagent.envs import make_vec_env
+
     seeds = [config.seed + rank * config.num_envs + i for i in range(config.num_envs)]
     envs = make_vec_env(env_name, config.num_envs, seed=seeds[0], **env_options)
     perm_rng = np.random.default_rng(config.seed + rank)
-    global_step, update, total_episodes = 0, 0, 0
+    counters = {"update": 0, "global_step": 0, "episodes": 0}
     if resume_state is None:
         seed_everything(config.seed + rank)
-        runner = EnvRunner(envs, seeds)
-    else:
-        if resume_state.get("version") != STATE_VERSION:
-            raise VlmAgentError(
-                f"trainer state version {resume_state.get('version')!r} is not {STATE_VERSION}"
-            )
-        global_step = int(resume_state["global_step"])
-        update = int(resume_state["update"])
-        total_episodes = int(resume_state["episodes"])
-        if optimizer is not None and resume_state.get("optimizer") is not None:
-            optimizer.load_state_dict(resume_state["optimizer"])
-            scheduler.load_state_dict(resume_state["scheduler"])
-        rank_states = resume_state["ranks"]
-        if rank < len(rank_states):
-            runner = EnvRunner(envs, seeds)
-            _load_rank_state(rank_states[rank], runner, perm_rng)
-        else:
-            # This rank was not in the checkpoint (more processes now): fresh envs.
-            seed_everything(config.seed + rank + global_step)
-            runner = EnvRunner(envs, [s + global_step for s in seeds])
-        if int(resume_state.get("world_size", world)) != world:
-            # Another number of processes: count updates by steps (not exact any more).
-            update = global_step // steps_per_update
-        update = min(update, num_updates)
-
-    # ---- output files
-    metrics_path, eval_path = out_dir / "metrics.jsonl", out_dir / "eval.jsonl"
-    writer = None
-    if is_main:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        run_config = {
-            "env": env_name,
-            "env_options": env_options,
-            "agent": agent.describe(),
-            "ppo": config.to_dict(),
-            "seed": config.seed,
-            "world_size": world,
-            "package_version": __version__,
-            "torch_version": torch.__version__,
-        }
-        write_text_atomic(out_dir / "config.json",
-                          json.dumps(json_safe(run_config), indent=2) + "\n")
-        _truncate_jsonl(metrics_path, global_step)
-        _truncate_jsonl(eval_path, global_step)
-        if tensorboard:
-            try:
-                from torch.utils.tensorboard import SummaryWriter
-            except ImportError:
-                raise VlmAgentError(
-                    "--tensorboard needs the tensorboard package (pip install tensorboard)"
-                ) from None
-
-            writer = SummaryWriter(str(out_dir / "tensorboard"), purge_step=global_step or None)
-    meta = {"env": env_name, "env_options": env_options, "world_size": world}
-
-    def trainer_state(
-        rank_states: list[dict[str, Any]],
-        counters: dict[str, int],
-        opt_state: Any,
-        sched_state: Any,
-    ) -> dict[str, Any]:
-        return {
-            "version": STATE_VERSION,
-            **counters,
-            "world_size": world,
-            "optimizer": opt_state,
-            "scheduler": sched_state,
-            "ranks": rank_states,
-        }
-
-    def snapshot() -> dict[str, Any]:
-        """The state at an update boundary, kept in (CPU) memory for Ctrl-C."""
-        return {
-            "weights": [p.detach().to("cpu", copy=True) for p in params],
-            "optimizer": _to_cpu(optimizer.state_dict()) if optimizer else None,
-            "scheduler": scheduler.state_dict() if scheduler else None,
-            "rank": _rank_state(runner, perm_rng),
-            "counters": {"global_step": global_step, "update": update, "episodes": total_episodes},
-        }
-
-    def save(path: Path, snap: dict[str, Any], rank_states: list[dict[str, Any]]) -> Path:
-        state = trainer_state(rank_states, snap["counters"], snap["optimizer"], snap["scheduler"])
-        return save_checkpoint(
-            path, agent, state, {**meta, "global_step": snap["counters"]["global_step"]}
+        return EnvRunner(envs, seeds), perm_rng, counters
+    if resume_state.get("version") != STATE_VERSION:
+        raise VlmAgentError(
+            f"trainer state version {resume_state.get('version')!r} is not {STATE_VERSION}"
         )
+    counters = {"update": int(resume_state["update"]),
+                "global_step": int(resume_state["global_step"]),
+                "episodes": int(resume_state["episodes"])}
+    if optimizer is not None and resume_state.get("optimizer") is not None:
+        optimizer.load_state_dict(resume_state["optimizer"])
+        scheduler.load_state_dict(resume_state["scheduler"])
+    rank_states = resume_state["ranks"]
+    if rank < len(rank_states):
+        runner = EnvRunner(envs, seeds)
+        _load_rank_state(rank_states[rank], runner, perm_rng)
+    else:
+        # This rank was not in the checkpoint (more processes now): fresh envs.
+        seed_everything(config.seed + rank + counters["global_step"])
+        runner = EnvRunner(envs, [s + counters["global_step"] for s in seeds])
+    if int(resume_state.get("world_size", world)) != world:
+        # Another number of processes: count updates by steps (not exact any more).
+        counters["update"] = counters["global_step"] // (config.batch_size * world)
+    return runner, perm_rng, counters
 
-    boundary = snapshot()
-    start_time, start_step = time.time(), global_step
-    last_metrics: dict[str, Any] | None = None
-    try:
-        while update < num_updates:
-            # ---- rollout
-            rollout = collect_rollout(agent, runner, config.num_steps)
-            prev_step = global_step
-            global_step += steps_per_update
 
-            # ---- advantages
-            advantages, returns = rollout_advantages(rollout, config)
+def _evaluate(agent: Agent, env_name: str, config: PPOConfig, env_options: dict[str, Any]
+              ) -> dict[str, Any]:
+    from vlmagent.evaluate import evaluate
 
-            # ---- PPO update
-            lr_now = _group_lr(optimizer, "policy", config.lr)
-            value_lr_now = _group_lr(optimizer, "value", config.value_lr)
-            losses = ppo_update(
-                agent, optimizer, params, rollout, advantages, returns, config, perm_rng, world
-            )
-            if scheduler is not None:
-                scheduler.step()
-            update += 1
-
-            # ---- metrics
-            episodes = _gather([(e.ret, e.length) for e in rollout.episodes], world)
-            total_episodes += len(episodes)
-            elapsed = max(time.time() - start_time, 1e-9)
-            metrics = {
-                "update": update,
-                "global_step": global_step,
-                "episodes": total_episodes,
-                **_episode_stats(episodes),
-                **losses,
-                "lr": lr_now,
-                "value_lr": value_lr_now,
-                "sps": int((global_step - start_step) / elapsed),
-            }
-            metrics = json_safe(metrics)
-            if is_main:
-                with metrics_path.open("a") as fh:
-                    fh.write(json.dumps(metrics) + "\n")
-                if writer is not None:
-                    for key, tag in TB_TAGS.items():
-                        if metrics.get(key) is not None:
-                            writer.add_scalar(tag, metrics[key], global_step)
-
-            # ---- periodic evaluation (main process, held-out seeds, isolated RNG)
-            if _crossed(global_step, prev_step, config.eval_every):
-                if is_main:
-                    from vlmagent.evaluate import evaluate
-
-                    stats = evaluate(
-                        agent,
-                        env_name,
-                        episodes=config.eval_episodes,
-                        seed=config.eval_seed,
-                        greedy=config.eval_greedy,
-                        env_options=env_options,
-                    )
-                    agent.train()
-                    with eval_path.open("a") as fh:
-                        fh.write(
-                            json.dumps(json_safe({"global_step": global_step, **stats.to_dict()}))
-                            + "\n"
-                        )
-                    if writer is not None:
-                        writer.add_scalar("eval/mean_return", stats.mean_return, global_step)
-                        writer.add_scalar("eval/success_rate", stats.success_rate, global_step)
-                acc.wait_for_everyone()
-
-            # ---- checkpoints
-            boundary = snapshot()
-            if _crossed(global_step, prev_step, config.checkpoint_every) and update < num_updates:
-                rank_states = _gather([boundary["rank"]], world)
-                if is_main:
-                    save(out_dir / "checkpoints" / f"step-{global_step}", boundary, rank_states)
-                acc.wait_for_everyone()
-
-            last_metrics = metrics
-            if is_main and on_update is not None:
-                on_update({**metrics, "total_steps": num_updates * steps_per_update})
-
-        rank_states = _gather([boundary["rank"]], world)
-        final = out_dir / "final"
-        heldout = None
-        if is_main:
-            save(final, boundary, rank_states)
-            if config.final_eval_episodes > 0:
-                heldout = _final_vs_start(agent, env_name, config, env_options, out_dir)
-        acc.wait_for_everyone()
-        return TrainResult("completed", global_step, out_dir, final, last_metrics, heldout)
-    except KeyboardInterrupt:
-        # Roll back to the last finished update, whatever was half done.
-        with torch.no_grad():
-            for p, w in zip(params, boundary["weights"], strict=True):
-                p.copy_(w)
-        step = boundary["counters"]["global_step"]
-        path = out_dir / "checkpoints" / f"step-{step}"
-        if is_main:
-            # No collectives here: other processes may be anywhere. Only this rank's env
-            # state is saved; resuming with more processes restarts the others' envs.
-            save(path, boundary, [boundary["rank"]])
-        return TrainResult("interrupted", step, out_dir, path, last_metrics)
-    finally:
-        if writer is not None:
-            writer.close()
-        envs.close()
+    stats = evaluate(agent, env_name, episodes=config.eval_episodes, seed=config.eval_seed,
+                     greedy=config.eval_greedy, env_options=env_options)
+    agent.train()
+    return stats.to_dict()
