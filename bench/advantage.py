@@ -2,16 +2,15 @@
 
 Plays the zero-shot policy of the bundled model (sampling, as PPO's rollouts do), labels
 every step with the oracle's optimal actions (``bench/capacity.py``'s ``best_actions``)
-and computes the advantages PPO would use with a critic that knows nothing (the value
-head's features explain none of the return, ``bench/critic.py``): the discounted Monte
-Carlo return minus its mean (``--baseline mean``) or the return itself (``none``). Printed: how often the sampled action is optimal, the mean
-advantage of optimal and of other actions with a Welch t, and the fraction of the
-advantage's variance that the action's optimality explains (its squared point-biserial
-correlation). A signal PPO can follow has optimal actions clearly above the others; the
-correlation says how many samples one unit of signal costs (about 1 / r^2).
+and computes the advantages PPO would use: the discounted Monte Carlo return minus a
+baseline (see :func:`signal`), for several discounts. Printed per (gamma, baseline): the
+mean advantage of optimal and of other actions with a Welch t, and r^2, the share of the
+advantage's variance that the action's optimality explains. A signal PPO can follow has
+optimal actions clearly above the others; 1 / r^2 is about how many PPO samples carry
+the information of one labelled (cloning) sample.
 
     python bench/advantage.py --env gotoredballgrey --steps 2048
-    python bench/advantage.py --env frozenlake --gamma 0.99
+    python bench/advantage.py --env frozenlake --gamma 0.99,0.9
 
 The last line is one JSON object.
 """
@@ -33,6 +32,19 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from capacity import best_actions  # noqa: E402  (a sibling bench script)
 
 
+def oracle_distance(env) -> int:
+    """Steps (macros on MiniGrid) from the current state to success on the shortest
+    path; -1 when unreachable."""
+    from vlmagent.pretrain import oracle
+
+    u = env.unwrapped
+    if hasattr(u, "desc") and hasattr(u, "s"):  # FrozenLake
+        row, col = divmod(int(u.s), u.desc.shape[1])
+        return int(oracle.frozenlake_distances(u.desc)[row, col])
+    task, targets = oracle.env_task(u)
+    return oracle.minigrid_distance(u.grid, u.agent_pos, u.agent_dir, targets, task)
+
+
 def play(agent, env_name: str, steps: int, seed: int, num_envs: int = 8) -> list[dict]:
     """Finished episodes of the sampling agent: per step the reward, whether the action
     was optimal (None where the oracle has no answer) and the action."""
@@ -48,13 +60,14 @@ def play(agent, env_name: str, steps: int, seed: int, num_envs: int = 8) -> list
         o, _ = env.reset(seed=next_seed[i])
         next_seed[i] += num_envs
         obs.append(o)
-        current.append({"rewards": [], "optimal": [], "actions": []})
+        current.append({"rewards": [], "optimal": [], "actions": [], "distance": []})
     episodes, taken = [], 0
     while taken < steps:
         probs = agent.action_probs({"image": np.stack([o["image"] for o in obs]),
                                     "text": [o["text"] for o in obs]})
         for i, env in enumerate(envs):
             best = best_actions(env)
+            current[i]["distance"].append(oracle_distance(env))
             a = int(torch.multinomial(probs[i], 1, generator=rng))
             o, r, term, trunc, _ = env.step(a)
             ep = current[i]
@@ -64,7 +77,7 @@ def play(agent, env_name: str, steps: int, seed: int, num_envs: int = 8) -> list
             taken += 1
             if term or trunc:
                 episodes.append(ep)
-                current[i] = {"rewards": [], "optimal": [], "actions": []}
+                current[i] = {"rewards": [], "optimal": [], "actions": [], "distance": []}
                 o, _ = env.reset(seed=next_seed[i])
                 next_seed[i] += num_envs
             obs[i] = o
@@ -80,28 +93,41 @@ def returns_to_go(rewards: list[float], gamma: float) -> np.ndarray:
 
 
 def signal(episodes: list[dict], gamma: float, baseline: str) -> dict:
-    adv, opt = [], []
+    """How well the advantage (return-to-go minus ``baseline``) separates optimal actions
+    from the others: their mean advantages, a Welch t and the squared point-biserial
+    correlation r^2 (the share of the advantage's variance that optimality explains).
+
+    Baselines: ``none``; ``mean`` (a constant, what a critic that reads nothing gives);
+    ``distance`` (the mean return-to-go of the steps at the same oracle distance from
+    success: a critic that knows the one state feature that matters, an upper reference).
+    """
+    adv, opt, dist = [], [], []
     for ep in episodes:
         g = returns_to_go(ep["rewards"], gamma)
         for t, o in enumerate(ep["optimal"]):
             if o is not None:
                 adv.append(g[t])
                 opt.append(o)
-    adv, opt = np.asarray(adv), np.asarray(opt, dtype=bool)
+                dist.append(ep["distance"][t])
+    adv, opt, dist = np.asarray(adv), np.asarray(opt, dtype=bool), np.asarray(dist)
     if baseline == "mean":
         adv = adv - adv.mean()
+    elif baseline == "distance":
+        base = np.zeros_like(adv)
+        for d in np.unique(dist):
+            base[dist == d] = adv[dist == d].mean()
+        adv = adv - base
     a, b = adv[opt], adv[~opt]
     se = np.sqrt(a.var(ddof=1) / len(a) + b.var(ddof=1) / len(b))
     r = np.corrcoef(adv, opt.astype(float))[0, 1]
     return {
+        "gamma": gamma,
+        "baseline": baseline,
         "samples": int(len(adv)),
-        "episodes": len(episodes),
-        "optimal_fraction": float(opt.mean()),
         "adv_optimal": float(a.mean()),
         "adv_other": float(b.mean()),
         "t": float((a.mean() - b.mean()) / se),
         "r2": float(r * r),
-        "mean_return": float(np.mean([returns_to_go(e["rewards"], 1.0)[0] for e in episodes])),
     }
 
 
@@ -109,8 +135,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="gotoredballgrey")
     parser.add_argument("--steps", type=int, default=2048)
-    parser.add_argument("--gamma", type=float, default=0.99)
-    parser.add_argument("--baseline", choices=("mean", "none"), default="mean")
+    parser.add_argument("--gamma", default="0.99,0.95,0.9", help="comma-separated")
     parser.add_argument("--seed", type=int, default=1)
     args = parser.parse_args()
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -124,12 +149,19 @@ def main() -> None:
     agent.eval()
     with contextlib.redirect_stdout(io.StringIO()):
         episodes = play(agent, args.env, args.steps, args.seed)
-    s = signal(episodes, args.gamma, args.baseline)
-    print(f"{args.env}: {s['samples']} steps in {s['episodes']} episodes (return "
-          f"{s['mean_return']:.3f}), optimal action sampled {s['optimal_fraction']:.3f}; "
-          f"advantage of optimal actions {s['adv_optimal']:+.3f} vs others "
-          f"{s['adv_other']:+.3f} (Welch t {s['t']:.1f}); r^2 {s['r2']:.4f}")
-    print(json.dumps({"env": args.env, "gamma": args.gamma, "baseline": args.baseline, **s,
+    rows = [signal(episodes, float(g), b) for g in args.gamma.split(",")
+            for b in ("none", "mean", "distance")]
+    labelled = [o for e in episodes for o in e["optimal"] if o is not None]
+    ret = float(np.mean([sum(e["rewards"]) for e in episodes]))
+    print(f"{args.env}: {len(labelled)} labelled steps in {len(episodes)} episodes (return "
+          f"{ret:.3f}), optimal action sampled {np.mean(labelled):.3f}")
+    print(f"{'gamma':>6} {'baseline':>9} {'adv optimal':>12} {'adv other':>10} {'t':>6} "
+          f"{'r^2':>7}")
+    for r in rows:
+        print(f"{r['gamma']:>6} {r['baseline']:>9} {r['adv_optimal']:>+12.3f} "
+              f"{r['adv_other']:>+10.3f} {r['t']:>6.1f} {r['r2']:>7.4f}")
+    print(json.dumps({"env": args.env, "episodes": len(episodes), "mean_return": ret,
+                      "optimal_fraction": float(np.mean(labelled)), "rows": rows,
                       "machine": f"{platform.machine()} {os.cpu_count()} cores"}))
 
 

@@ -375,3 +375,58 @@ def test_exact_kl_against_a_hand_computed_value():
     new = torch.log(torch.tensor([[0.25, 0.5, 0.25], [1 / 3, 1 / 3, 1 / 3]]))
     # First state: 0.5 ln 2 + 0.25 ln 0.5 = 0.25 ln 2; second: 0.
     assert float(exact_kl(old, new)) == pytest.approx(0.25 * np.log(2) / 2)
+
+
+def test_target_kl_ends_the_epochs_once_the_mean_approx_kl_passes_it():
+    agent = cnn_agent("frozenlake")
+    rollout, adv, ret = frozenlake_rollout(agent)
+    for target_kl, expected_steps in ((None, 3 * 4), (1e-12, 4), (1e9, 3 * 4)):
+        config = tiny_config(num_minibatches=4, update_epochs=3, target_kl=target_kl)
+        assert optimizer_steps(agent, rollout, adv, ret, config, lr=1e-2)[0] == expected_steps
+
+
+def policy_gradient(agent, rollout, adv, ret, config):
+    """The policy group's gradient of the first (only) optimizer step of one update."""
+    agent = copy.deepcopy(agent)
+    params = [p for ps in agent.trainable_groups().values() for p in ps]
+    policy = agent.trainable_groups()["policy"]
+    seen = []
+
+    class Spy(torch.optim.SGD):
+        def step(self, closure=None):
+            seen.append(torch.cat([p.grad.reshape(-1) for p in policy]).clone())
+            return super().step(closure)
+
+    ppo_update(agent, Spy(params, lr=0.0), params, rollout, adv, ret, config,
+               np.random.default_rng(0))
+    return seen[0]
+
+
+@pytest.mark.parametrize("norm_adv", [True, False])
+def test_norm_adv_decides_whether_the_advantage_scale_reaches_the_gradient(norm_adv):
+    """Without normalization, advantages x10 give a policy gradient x10 (in the linear,
+    unclipped regime of the first step); with it, the same gradient."""
+    agent = cnn_agent("frozenlake")
+    rollout, adv, ret = frozenlake_rollout(agent)
+    config = tiny_config(num_minibatches=1, update_epochs=1, norm_adv=norm_adv, ent_coef=0.0,
+                         vf_coef=0.0, max_grad_norm=1e9)
+    g1 = policy_gradient(agent, rollout, adv, ret, config)
+    g10 = policy_gradient(agent, rollout, adv * 10, ret, config)
+    assert g1.abs().max() > 0
+    expected = g1 if norm_adv else 10 * g1
+    assert torch.allclose(g10, expected, rtol=1e-4, atol=1e-7)
+
+
+def test_each_learning_rate_reaches_its_own_parameter_group(tmp_path):
+    """lr moves the policy group and value_lr the value group, each alone."""
+    for name, lrs in (("policy", {"lr": 1e-2, "value_lr": 1e-12}),
+                      ("value", {"lr": 1e-12, "value_lr": 1e-2})):
+        agent = cnn_agent()
+        before = {g: torch.cat([p.detach().flatten() for p in ps]).clone()
+                  for g, ps in agent.trainable_groups().items()}
+        train(agent, EMPTY, tiny_config(total_steps=64, anneal_lr=False, **lrs),
+              tmp_path / name, env_options=SMALL)
+        moved = {g: float((torch.cat([p.detach().flatten() for p in ps]) - before[g]).abs().max())
+                 for g, ps in agent.trainable_groups().items()}
+        other = "value" if name == "policy" else "policy"
+        assert moved[name] > 1e-4 and moved[other] < 1e-8, moved

@@ -20,7 +20,6 @@ never half of one. Every problem a user can cause while loading is a one-line
 from __future__ import annotations
 
 import contextlib
-import importlib
 import json
 import os
 import re
@@ -39,12 +38,6 @@ from vlmagent.errors import VlmAgentError
 FORMAT_VERSION = 1
 INFO_FILE = "vlmagent.json"
 STATE_FILE = "trainer_state.pt"
-#: Where each agent kind's class lives, for rebuilding without ``make_agent``.
-AGENT_CLASSES = {
-    "cnn": ("vlmagent.agents.cnn", "CNNAgent"),
-    "random": ("vlmagent.agents.random", "RandomAgent"),
-    "vlm": ("vlmagent.agents.vlm", "VLMAgent"),
-}
 _STEP_DIR = re.compile(r"^step-(\d+)$")
 
 
@@ -197,12 +190,9 @@ def load_checkpoint(directory: Path) -> Checkpoint:
 
 
 def _agent_class(kind: str) -> Any:
-    if kind not in AGENT_CLASSES:
-        raise VlmAgentError(
-            f"unknown agent kind {kind!r} in checkpoint; known: {', '.join(AGENT_CLASSES)}"
-        )
-    module, name = AGENT_CLASSES[kind]
-    return getattr(importlib.import_module(module), name)
+    from vlmagent.agents import agent_kind
+
+    return agent_kind(kind, "agent kind").load_class()
 
 
 def rebuild_agent(directory: Path | Checkpoint) -> Any:

@@ -41,7 +41,10 @@ class Cell:
 
     @property
     def trains(self) -> bool:
-        return self.agent in ("vlm", "cnn")
+        """PPO trains this cell's agent (``zeroshot`` is the VLM without training)."""
+        from vlmagent.agents import AGENTS
+
+        return self.agent in AGENTS and AGENTS[self.agent].trains
 
     @property
     def eval_path(self) -> Path:
