@@ -16,7 +16,8 @@ from vlmagent.models.lora import apply_lora, lora_parameters
 from vlmagent.prompts import PromptBuilder
 from vlmagent.scoring import ActionScorer
 
-FAMILIES = ["idefics", "idefics2", "idefics3", "smolvlm", "llava", "llama"]
+FAMILIES = ["idefics", "idefics2", "idefics3", "smolvlm", "llava", "llama",
+            "qwen2_vl", "qwen2_5_vl", "qwen3_vl", "gemma3"]
 TEXTS = [
     "I took action noop.\nI see:\n- a wall 1 step to my north",
     "Possible game actions are: move forward, pick up, move left, move right, move back.\n"

@@ -32,6 +32,26 @@ action?" by default): the last token of the user turn before any end-of-turn mar
 assistant header or action template. It comes from the prefix pass (no extra forward)
 and depends on the state only, not on the action template or the action set.
 
+What the packed row must reproduce beyond the causal mask, per family (the full path
+leaves it to the model's own forward, given the per-token modality types):
+
+- Multimodal RoPE (Qwen2-VL, Qwen2.5-VL, Qwen3-VL): positions are 3-D (temporal, height,
+  width). The prefix's come from the model's ``get_rope_index`` (an image's tokens get
+  their grid coordinates; the text after it continues at max + 1 in all three); every
+  action's continuation then restarts at the prefix's largest position + 1, in all three
+  components alike, instead of at the prefix's token count (which is what 1-D models
+  use and is wrong here: an image of h x w merged patches advances positions by
+  max(h, w), not by h * w). They go to the model as ``position_ids`` of shape (3, B, L)
+  with the 4D mask: its text model uses explicit 3-D positions as given and returns a
+  prepared 4D mask unchanged (a 4th leading row, "text positions", is only read to
+  build masks from packed 2-D position ids, which a 4D mask makes moot).
+- Bidirectional image attention (Gemma 3): tokens of one image also see the image's
+  later tokens, as ``token_type_ids`` make the model's own mask do.
+- Sliding-window layers (Gemma 3; Qwen-VL with ``use_sliding_window``): a prepared 4D
+  mask would be used as-is for every layer, so the text model gets a dict
+  ``{"full_attention": mask, "sliding_attention": mask within the window}`` (the form
+  the model's own mask mapping has), the window counted in unpacked positions.
+
 Prompts are tokenized by us (for offsets). Families whose processor expands an image
 placeholder into many tokens (Idefics2/3, SmolVLM, LLaVA) are run through the
 processor once per state, and our tokenization of the text after the image is
@@ -58,7 +78,8 @@ ACTION_NORMS = ("sum", "token", "word")
 #: What the value head reads: the value token's hidden state, the mean over the state
 #: prompt's tokens (start to value token), or both side by side.
 VALUE_INPUTS = ("last", "mean", "last+mean")
-_TEXT_KEYS = ("input_ids", "attention_mask", "token_type_ids", "offset_mapping")
+_TEXT_KEYS = ("input_ids", "attention_mask", "token_type_ids", "mm_token_type_ids",
+              "offset_mapping")
 
 
 @dataclass
@@ -311,6 +332,12 @@ class ActionScorer:
             heads.append(proc_ids[: len(proc_ids) - len(tail)])
             cut.append(c)
         inputs = {k: v for k, v in out.items() if k not in _TEXT_KEYS and hasattr(v, "shape")}
+        if self.family.flat_pixel_values:
+            # (sum of patches, D) -> (B, patches, D): one image per state, all the same size.
+            patches = inputs["image_grid_thw"].prod(-1)
+            if len(set(patches.tolist())) != 1:
+                raise VlmAgentError("all images of a batch must have the same size")
+            inputs["pixel_values"] = inputs["pixel_values"].view(b_count, int(patches[0]), -1)
         return inputs, heads, cut
 
     def _idefics_pixels(self, pil) -> dict[str, torch.Tensor]:
@@ -351,7 +378,18 @@ class ActionScorer:
             feats = dec.perceiver_resampler(feats)
         return key, feats  # (B, S, D): one image per state
 
-    def _run(self, ids: torch.Tensor, mask: torch.Tensor, pos: torch.Tensor,
+    def _model_images(self, images: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Image inputs as the model's forward takes them, on its device."""
+        out = {k: v.to(self._device) for k, v in images.items()}
+        if self.family.flat_pixel_values:
+            out["pixel_values"] = out["pixel_values"].flatten(0, 1)  # (B * P, D)
+        return out
+
+    def _image_token_id(self) -> int:
+        cfg = self.hf_model.config
+        return int(cfg.image_token_id)
+
+    def _run(self, ids: torch.Tensor, mask: Any, pos: torch.Tensor | None,
              extra: dict[str, Any]) -> Any:
         return self._decoder()(
             input_ids=ids, attention_mask=mask, position_ids=pos, use_cache=False, **extra,
@@ -412,6 +450,12 @@ class ActionScorer:
                 mask = torch.ones_like(ids)
                 pos = torch.arange(len(seq), device=dev)[None]
                 extra = self._extra_single(enc, b, a)
+                if self.family.token_type_key and enc.image_inputs is not None:
+                    # As the processor's: the model derives M-RoPE positions (Qwen-VL) or
+                    # the bidirectional image mask (Gemma 3) from them.
+                    extra[self.family.token_type_key] = (ids == self._image_token_id()).long()
+                    if self.family.mrope:
+                        pos = None  # the model's own get_rope_index
                 hidden = self._run(ids, mask, pos, extra).last_hidden_state[0]  # (T, H)
                 s, e = enc.act_start[b][a], enc.act_end[b][a]
                 row.append(self._token_logprobs(hidden[s - 1:e - 1], ids[0, s:e]).sum())
@@ -429,7 +473,7 @@ class ActionScorer:
             return {key: feats, "image_attention_mask": img_mask}
         if enc.image_inputs is None:
             return {}
-        return {k: v[b:b + 1].to(dev) for k, v in enc.image_inputs.items()}
+        return self._model_images({k: v[b:b + 1] for k, v in enc.image_inputs.items()})
 
     def _score_prefix(self, enc: EncodedStates) -> ScoreOutput:
         dev = self._device
@@ -479,13 +523,16 @@ class ActionScorer:
         sees_prefix = (key == -2) & (query != -1)
         same_action = (key == query) & (query >= 0)
         allowed = causal & (sees_prefix | same_action)  # (B, L, L)
+        if self.family.bidirectional_image and enc.image_inputs is not None:
+            allowed |= self._same_image(ids)
         allowed |= torch.eye(lmax, dtype=torch.bool)  # padding attends to itself (no NaN)
-        dtype = self._dtype
-        mask4 = torch.zeros(allowed.shape, dtype=dtype).masked_fill(
-            ~allowed, torch.finfo(dtype).min)[:, None]  # additive, (B, 1, L, L)
+        mask = self._layer_masks(allowed, pos)
 
         extra = self._prefix_extras(enc, rows, plen, lmax)
-        hidden = self._run(ids.to(dev), mask4.to(dev), pos.to(dev), extra).last_hidden_state
+        rope_pos = pos
+        if self.family.mrope and enc.image_inputs is not None:
+            rope_pos = self._mrope_positions(ids, pos, segment, plen, enc.image_inputs)
+        hidden = self._run(ids.to(dev), mask, rope_pos.to(dev), extra).last_hidden_state
         value_h = self._value_features(hidden, enc.value_pos)  # (B, H) or (B, 2H)
         tb = torch.tensor(tgt_b, device=dev)
         lp = self._token_logprobs(hidden[tb, torch.tensor(tgt_src, device=dev)],
@@ -493,6 +540,64 @@ class ActionScorer:
         sums = torch.zeros(b_count * a_count, device=dev, dtype=lp.dtype).index_add(
             0, torch.tensor(tgt_row, device=dev), lp)
         return self._finish(sums.view(b_count, a_count), enc, value_h)
+
+    def _same_image(self, ids: torch.Tensor) -> torch.Tensor:
+        """(B, L, L) True where query and key are tokens of the same image: each run of
+        image tokens is one image (as Gemma 3's ``get_block_sequence_ids_for_mask``)."""
+        img = ids == self._image_token_id()  # (B, L)
+        starts = img & ~torch.nn.functional.pad(img, (1, 0))[:, :-1]
+        block = torch.where(img, starts.long().cumsum(1), 0)  # 1, 2, ... on images, 0 else
+        return (block[:, :, None] == block[:, None, :]) & (block[:, :, None] > 0)
+
+    def _layer_masks(self, allowed: torch.Tensor, pos: torch.Tensor) -> Any:
+        """The additive 4D mask (B, 1, L, L), or one per layer type when the text model
+        has sliding-window layers: a prepared 4D mask is used as-is for every layer, so
+        the window (``key > query - window`` in the model's masks) is applied here, on
+        the unpacked positions ``pos`` (B, L)."""
+        dtype, dev = self._dtype, self._device
+
+        def additive(ok: torch.Tensor) -> torch.Tensor:
+            return torch.zeros(ok.shape, dtype=dtype).masked_fill(
+                ~ok, torch.finfo(dtype).min)[:, None].to(dev)  # (B, 1, L, L)
+
+        text_cfg = self._text_config()
+        types = set(getattr(text_cfg, "layer_types", None) or ())
+        window = getattr(text_cfg, "sliding_window", None)
+        if "sliding_attention" not in types or not window:
+            return additive(allowed)
+        if types - {"full_attention", "sliding_attention"}:
+            raise VlmAgentError(f"prefix scoring cannot build masks for layer types "
+                                f"{sorted(types)}; use --scoring full")
+        near = (pos[:, :, None] - pos[:, None, :]) < window  # (B, L, L)
+        return {"full_attention": additive(allowed),
+                "sliding_attention": additive(allowed & near)}
+
+    def _mrope_positions(self, ids: torch.Tensor, pos: torch.Tensor, segment: torch.Tensor,
+                         plen: list[int], images: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(3, B, L) M-RoPE positions of the packed rows.
+
+        The prefix (which holds the image) gets the model's own ``get_rope_index``; each
+        continuation token k gets ``max(prefix positions) + 1 + k`` in all three
+        components, which is what ``get_rope_index`` gives the same token in the action's
+        full prompt (text after an image continues at its maximum + 1). Padding: 0.
+        """
+        b_count, pmax = ids.shape[0], max(plen)
+        prefix = ids[:, :pmax]
+        in_prefix = (torch.arange(pmax)[None, :] < torch.tensor(plen)[:, None]).long()  # (B, P)
+        types = (prefix == self._image_token_id()).long() * in_prefix
+        rope, _ = self._decoder().get_rope_index(
+            prefix, mm_token_type_ids=types, image_grid_thw=images["image_grid_thw"],
+            attention_mask=in_prefix,
+        )  # (3, B, P)
+        rope = rope.to(pos.device)
+        out = torch.zeros(3, b_count, ids.shape[1], dtype=torch.long)
+        for b in range(b_count):
+            p = plen[b]
+            out[:, b, :p] = rope[:, b, :p]
+            cont = segment[b] >= 0
+            # pos is p + k on continuation token k.
+            out[:, b, cont] = (pos[b, cont] - p + rope[:, b, :p].max() + 1)[None]
+        return out
 
     def _prefix_extras(self, enc: EncodedStates, rows: list[list[int]], plen: list[int],
                        lmax: int) -> dict[str, Any]:
@@ -509,7 +614,7 @@ class ActionScorer:
             return {key: feats, "image_attention_mask": img.to(dev)}
         if enc.image_inputs is None:
             return {}
-        return {k: v.to(dev) for k, v in enc.image_inputs.items()}
+        return self._model_images(enc.image_inputs)
 
     def _pad_id(self) -> int:
         pid = self.tokenizer.pad_token_id

@@ -4,8 +4,18 @@ A family is found from the checkpoint's ``config.json`` ``model_type``, never fr
 repository name. What differs between families and matters to us is small: whether
 it sees images, how an image appears in a prompt string (one placeholder the
 processor expands, or Idefics v1's ``<fake_token_around_image><image>...`` which we
-write ourselves), and where its language model lives (for the LoRA preset
-``language``). Everything else goes through the Auto classes.
+write ourselves), where its language model lives (for the LoRA preset ``language``),
+and what the packed prefix scoring must reproduce of the model's own forward: Qwen-VL's
+multimodal RoPE (3-D position ids), Gemma 3's bidirectional attention inside an image.
+Everything else goes through the Auto classes.
+
+Gemma 3 and final-logit soft-capping: ``Gemma3ForConditionalGeneration`` in the pinned
+transformers (5.27) computes ``logits = lm_head(hidden)`` without applying
+``text_config.final_logit_softcapping`` (only the text-only ``Gemma3ForCausalLM`` does),
+and the published Gemma 3 configs set it to null. Scoring uses ``lm_head`` on the
+decoder's hidden states, which is what that model does; the tiny Gemma 3 sets a small
+cap on purpose, so the teacher-forced test fails if a transformers upgrade starts
+applying it.
 """
 
 from __future__ import annotations
@@ -34,6 +44,27 @@ class Family:
     #: for Idefics v1, whose processor takes interleaved lists instead, so vlmagent
     #: tokenizes the prompt string itself and builds the image inputs.
     processor_expands_image: bool = True
+    #: Multimodal RoPE (Qwen2-VL, Qwen2.5-VL, Qwen3-VL): text positions are 3-D (temporal,
+    #: height, width) from the model's ``get_rope_index``; an image of h x w merged
+    #: patches advances them by max(h, w), not by its token count.
+    mrope: bool = False
+    #: Image tokens attend to every token of their own image, later ones included
+    #: (Gemma 3); the packed tree mask keeps that.
+    bidirectional_image: bool = False
+    #: The forward keyword that carries per-token modality types (1 on image tokens),
+    #: from which the model derives its default positions or masks:
+    #: ``mm_token_type_ids`` (Qwen-VL: M-RoPE positions) or ``token_type_ids`` (Gemma 3:
+    #: bidirectional image attention). None: the model needs none.
+    token_type_key: str | None = None
+    #: The processor returns ``pixel_values`` as every image's patches concatenated,
+    #: ``(sum of patches, D)``, with ``image_grid_thw`` giving each image's grid (Qwen-VL).
+    #: vlmagent keeps them as ``(states, patches, D)`` so that states slice and stack as
+    #: for the other families, and flattens them again for the forward.
+    flat_pixel_values: bool = False
+    #: The processor class cannot be built here without torchvision (Qwen-VL's checks
+    #: its video processor): :mod:`vlmagent.models.processors` has a stand-in that does
+    #: the same for images, used when ``AutoProcessor`` fails.
+    needs_processor_fallback: bool = False
 
 
 _QKV = r"(q_proj|k_proj|v_proj)"
@@ -53,6 +84,31 @@ FAMILIES: dict[str, Family] = {
         Family("idefics3", ("idefics3",), True, rf".*text_model.*\.{_QKV}"),
         Family("smolvlm", ("smolvlm",), True, rf".*text_model.*\.{_QKV}"),
         Family("llava", ("llava",), True, rf".*language_model.*\.{_QKV}"),
+        *(
+            Family(
+                name,
+                (name,),
+                True,
+                # The vision tower's attention is one fused ``qkv``: only the LM matches.
+                rf".*language_model.*\.{_QKV}",
+                image_text="<|vision_start|><|image_pad|><|vision_end|>",
+                mrope=True,
+                token_type_key="mm_token_type_ids",
+                flat_pixel_values=True,
+                needs_processor_fallback=True,
+            )
+            for name in ("qwen2_vl", "qwen2_5_vl", "qwen3_vl")
+        ),
+        Family(
+            "gemma3",
+            ("gemma3",),
+            True,
+            # Not the SigLIP tower's ``vision_tower...self_attn.q_proj``.
+            rf".*language_model.*\.{_QKV}",
+            image_text="<start_of_image>",
+            bidirectional_image=True,
+            token_type_key="token_type_ids",
+        ),
         # Llama-style decoder-only LMs: same module names, lm_head without soft-capping.
         Family("llama", ("llama", "mistral", "qwen2", "qwen3"), False, rf".*\.{_QKV}"),
     )

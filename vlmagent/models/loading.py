@@ -196,6 +196,29 @@ def quiet_libraries() -> None:
     logging.getLogger("bitsandbytes").setLevel(logging.ERROR)
 
 
+def _load_processor(auto: Any, family: Family, source: str, local_only: bool,
+                    trust_remote_code: bool) -> Any:
+    """``AutoProcessor``, or the family's stand-in where that cannot be built here.
+
+    The Qwen-VL processors need torchvision just to be constructed (their video
+    processor); without it they raise ImportError (loading) or AttributeError
+    (constructing), and :class:`vlmagent.models.processors.QwenVLImageProcessor` does the
+    same for images. With torchvision the real processor is used.
+    """
+    try:
+        return auto.from_pretrained(
+            source, local_files_only=local_only, trust_remote_code=trust_remote_code
+        )
+    except (ImportError, AttributeError):
+        if not family.needs_processor_fallback:
+            raise
+    from vlmagent.models.processors import QwenVLImageProcessor
+
+    return QwenVLImageProcessor.from_pretrained(
+        source, local_files_only=local_only, trust_remote_code=trust_remote_code
+    )
+
+
 def load_model(
     model: str | os.PathLike | None,
     *,
@@ -233,9 +256,8 @@ def load_model(
     try:
         hf_model = cls.from_pretrained(source, **kwargs)
         if family.is_vlm:
-            processor = AutoProcessor.from_pretrained(
-                source, local_files_only=local_only, trust_remote_code=trust_remote_code
-            )
+            processor = _load_processor(AutoProcessor, family, source, local_only,
+                                        trust_remote_code)
         else:
             processor = AutoTokenizer.from_pretrained(
                 source, local_files_only=local_only, trust_remote_code=trust_remote_code

@@ -27,7 +27,9 @@ from pathlib import Path
 
 from vlmagent.errors import VlmAgentError
 
-TINY_FAMILIES = ("idefics", "idefics2", "idefics3", "smolvlm", "llava", "llama")
+TINY_FAMILIES = ("idefics", "idefics2", "idefics3", "smolvlm", "llava", "llama",
+                 "qwen2_vl", "qwen2_5_vl", "qwen3_vl", "gemma3")
+QWEN_FAMILIES = ("qwen2_vl", "qwen2_5_vl", "qwen3_vl")
 
 # Special tokens the processors look up. Idefics3 also resolves <global-img> and the
 # <row_i_col_j> tile tags even when image splitting is off.
@@ -36,6 +38,12 @@ _IMAGE_SPECIALS = ["<image>", "<fake_token_around_image>", "<end_of_utterance>"]
 _IDEFICS3_SPECIALS = ["<global-img>"] + [
     f"<row_{i}_col_{j}>" for i in range(1, 7) for j in range(1, 7)
 ]
+_QWEN_SPECIALS = ["<|im_start|>", "<|im_end|>", "<|vision_start|>", "<|vision_end|>",
+                  "<|image_pad|>", "<|video_pad|>"]
+# Gemma3Processor reads these as tokenizer attributes (``tokenizer.boi_token`` ...).
+_GEMMA3_NAMED = {"boi_token": "<start_of_image>", "eoi_token": "<end_of_image>",
+                 "image_token": "<image_soft_token>"}
+_GEMMA3_SPECIALS = [*_GEMMA3_NAMED.values(), "<start_of_turn>", "<end_of_turn>"]
 
 
 @dataclass(frozen=True)
@@ -73,6 +81,39 @@ _LLAVA_STYLE_TEMPLATE = (
     "{% if part['type'] == 'image' %}<image>\n{% else %}{{ part['text'] }}{% endif %}"
     "{% endfor %}{% endif %} {% endfor %}"
     "{% if add_generation_prompt %}ASSISTANT:{% endif %}"
+)
+# Qwen2-VL / Qwen2.5-VL: default system turn, image as <|vision_start|><|image_pad|>...
+_QWEN2_VL_STYLE_TEMPLATE = (
+    "{% for message in messages %}"
+    "{% if loop.first and message['role'] != 'system' %}"
+    "<|im_start|>system\nYou are a helpful assistant.<|im_end|>\n{% endif %}"
+    "<|im_start|>{{ message['role'] }}\n"
+    "{% if message['content'] is string %}{{ message['content'] }}{% else %}"
+    "{% for part in message['content'] %}"
+    "{% if part['type'] == 'image' %}<|vision_start|><|image_pad|><|vision_end|>"
+    "{% elif part['type'] == 'text' %}{{ part['text'] }}{% endif %}"
+    "{% endfor %}{% endif %}<|im_end|>\n{% endfor %}"
+    "{% if add_generation_prompt %}<|im_start|>assistant\n{% endif %}"
+)
+# Qwen3-VL: the same turns without the default system turn.
+_QWEN3_VL_STYLE_TEMPLATE = (
+    "{% for message in messages %}<|im_start|>{{ message['role'] }}\n"
+    "{% if message['content'] is string %}{{ message['content'] }}{% else %}"
+    "{% for part in message['content'] %}"
+    "{% if part['type'] == 'image' %}<|vision_start|><|image_pad|><|vision_end|>"
+    "{% elif part['type'] == 'text' %}{{ part['text'] }}{% endif %}"
+    "{% endfor %}{% endif %}<|im_end|>\n{% endfor %}"
+    "{% if add_generation_prompt %}<|im_start|>assistant\n{% endif %}"
+)
+_GEMMA3_STYLE_TEMPLATE = (
+    "{{ bos_token }}{% for message in messages %}"
+    "<start_of_turn>{{ 'model' if message['role'] == 'assistant' else message['role'] }}\n"
+    "{% if message['content'] is string %}{{ message['content'] | trim }}{% else %}"
+    "{% for part in message['content'] %}"
+    "{% if part['type'] == 'image' %}<start_of_image>"
+    "{% elif part['type'] == 'text' %}{{ part['text'] | trim }}{% endif %}"
+    "{% endfor %}{% endif %}<end_of_turn>\n{% endfor %}"
+    "{% if add_generation_prompt %}<start_of_turn>model\n{% endif %}"
 )
 _LLAMA_STYLE_TEMPLATE = (
     "{{ bos_token }}{% for message in messages %}"
@@ -152,6 +193,10 @@ def image_specials(family: str) -> list[str]:
     extra = list(_IMAGE_SPECIALS)
     if family in ("idefics3", "smolvlm"):
         extra += _IDEFICS3_SPECIALS
+    if family in QWEN_FAMILIES:
+        extra += _QWEN_SPECIALS
+    if family == "gemma3":
+        extra += _GEMMA3_SPECIALS
     return extra
 
 
@@ -160,9 +205,12 @@ def build_tokenizer(
     extra_specials: list[str] | None = None,
     seed: int = 0,
     texts: list[str] | None = None,
+    named_specials: dict[str, str] | None = None,
 ):
     """A byte-level BPE ``PreTrainedTokenizerFast`` trained on ``texts`` (default:
-    :func:`description_corpus`).
+    :func:`description_corpus`). ``named_specials`` become tokenizer attributes
+    (``{"boi_token": "<start_of_image>"}`` -> ``tok.boi_token``, ``tok.boi_token_id``),
+    saved with it; their tokens must be in ``extra_specials``.
 
     Byte-level, so any text (including characters the corpus never saw) is encodable;
     fast, so ``return_offsets_mapping`` works for scoring.
@@ -191,6 +239,7 @@ def build_tokenizer(
         eos_token="</s>",
         unk_token="<unk>",
         additional_special_tokens=extra,
+        **({"extra_special_tokens": dict(named_specials)} if named_specials else {}),
     )
 
 
@@ -252,7 +301,8 @@ def build_tiny_model(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
 
-    tok = build_tokenizer(size.vocab_size, image_specials(family), seed=seed)
+    tok = build_tokenizer(size.vocab_size, image_specials(family), seed=seed,
+                          named_specials=_GEMMA3_NAMED if family == "gemma3" else None)
     vocab = len(tok)
     image_id = tok.convert_tokens_to_ids("<image>") if family != "llama" else None
     text_kw = _text_kwargs(size, vocab, tok)
@@ -426,9 +476,117 @@ def _build(family, size, tok, text_kw, image_id, image_size, patch_size, patches
         )
         return model, processor
 
+    if family in QWEN_FAMILIES:
+        return build_qwen_vl(family, size, tok, text_kw)
+    if family == "gemma3":
+        return build_gemma3(size, tok, text_kw, image_size, patch_size)
+
     # family == "llama": a text-only causal LM; the "processor" is the tokenizer.
     from transformers import LlamaConfig, LlamaForCausalLM
 
     model = LlamaForCausalLM(LlamaConfig(**text_kw))
     tok.chat_template = _LLAMA_STYLE_TEMPLATE
     return model, tok
+
+
+def build_qwen_vl(family: str, size: TinySize, tok, text_kw: dict):
+    """A random Qwen2-VL / Qwen2.5-VL / Qwen3-VL and its processor around ``tok``.
+
+    Patches of 8 px merged 2 x 2; ``min_pixels``/``max_pixels`` keep an image between
+    16 x 16 and 64 x 64 px, so a 40 x 40 image is resized to 48 x 48: a 6 x 6 patch grid,
+    3 x 3 = 9 image tokens whose M-RoPE positions span only 3 steps (that difference from
+    1-D positions is what the exactness tests exercise). ``mrope_section`` splits the 8
+    rotary frequencies between time, height and width. The processor is
+    :class:`vlmagent.models.processors.QwenVLImageProcessor` (the real ones cannot be
+    built without torchvision); it saves the same files a hub checkpoint has.
+    """
+    from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import (
+        Qwen2VLImageProcessorPil,
+    )
+
+    from vlmagent.models.processors import QwenVLImageProcessor
+
+    patch, merge = 8, 2
+    ids = {name: tok.convert_tokens_to_ids(t) for name, t in (
+        ("image_token_id", "<|image_pad|>"), ("video_token_id", "<|video_pad|>"),
+        ("vision_start_token_id", "<|vision_start|>"),
+        ("vision_end_token_id", "<|vision_end|>"))}
+    head_dim = size.hidden // size.heads
+    # Rotary frequencies: head_dim / 2, split (time, height, width).
+    half = head_dim // 2
+    section = [half - 2 * (half * 3 // 8), half * 3 // 8, half * 3 // 8]
+    text = dict(text_kw, rope_parameters={"rope_type": "default", "rope_theta": 10000.0,
+                                          "mrope_section": section})
+    vision = dict(depth=size.layers, hidden_size=size.hidden, num_heads=size.heads,
+                  patch_size=patch, spatial_merge_size=merge, temporal_patch_size=2)
+    if family == "qwen2_vl":
+        from transformers import Qwen2VLConfig as Config
+        from transformers import Qwen2VLForConditionalGeneration as Model
+
+        vision.update(embed_dim=size.hidden, hidden_size=size.hidden, mlp_ratio=2)
+        template = _QWEN2_VL_STYLE_TEMPLATE
+    elif family == "qwen2_5_vl":
+        from transformers import Qwen2_5_VLConfig as Config
+        from transformers import Qwen2_5_VLForConditionalGeneration as Model
+
+        vision.update(intermediate_size=size.intermediate, out_hidden_size=size.hidden,
+                      window_size=2 * patch * merge, fullatt_block_indexes=[size.layers - 1])
+        template = _QWEN2_VL_STYLE_TEMPLATE
+    else:
+        from transformers import Qwen3VLConfig as Config
+        from transformers import Qwen3VLForConditionalGeneration as Model
+
+        text.update(head_dim=head_dim)
+        text["rope_parameters"] = dict(text["rope_parameters"], mrope_interleaved=True)
+        vision.update(intermediate_size=size.intermediate, out_hidden_size=size.hidden,
+                      num_position_embeddings=64, deepstack_visual_indexes=[0])
+        template = _QWEN3_VL_STYLE_TEMPLATE
+    cfg = Config(text_config=text, vision_config=vision, tie_word_embeddings=False, **ids)
+    model = Model(cfg)
+    ip = Qwen2VLImageProcessorPil(patch_size=patch, merge_size=merge, temporal_patch_size=2,
+                                  min_pixels=16 * 16, max_pixels=64 * 64)
+    tok.chat_template = template
+    return model, QwenVLImageProcessor(ip, tok, template)
+
+
+def build_gemma3(size: TinySize, tok, text_kw: dict, image_size: int, patch_size: int):
+    """A random Gemma 3 VLM and its (real) ``Gemma3Processor`` around ``tok``.
+
+    Two layers, one sliding-window (window 24 tokens, shorter than the test prompts, so
+    the sliding masks matter) and one global, as Gemma 3's 5:1 pattern in miniature.
+    4 image tokens (the 4 x 4 patches average-pooled 2 x 2); the image projection, which
+    the library initializes to zero, is drawn at random. ``final_logit_softcapping``
+    is set (1.0, strong) although the model class does not apply it (see
+    :mod:`vlmagent.models.families`): the exactness tests then show scoring does as the
+    model does.
+    """
+    import torch
+    from transformers import Gemma3Config, Gemma3ForConditionalGeneration, Gemma3Processor
+    from transformers.models.gemma3.image_processing_pil_gemma3 import Gemma3ImageProcessorPil
+
+    tokens = 4
+    head_dim = size.hidden // size.heads
+    text = dict(text_kw, model_type="gemma3_text", head_dim=head_dim,
+                query_pre_attn_scalar=head_dim, sliding_window=24,
+                layer_types=["sliding_attention", "full_attention"][: size.layers]
+                + ["full_attention"] * max(0, size.layers - 2),
+                final_logit_softcapping=1.0)
+    cfg = Gemma3Config(
+        text_config=text,
+        vision_config=dict(model_type="siglip_vision_model", vision_use_head=False,
+                           **_vision_kwargs(size, image_size, patch_size)),
+        mm_tokens_per_image=tokens,
+        boi_token_index=tok.boi_token_id,
+        eoi_token_index=tok.eoi_token_id,
+        image_token_index=tok.image_token_id,
+        tie_word_embeddings=False,
+    )
+    model = Gemma3ForConditionalGeneration(cfg)
+    # The library starts the image projection at zero (images would have no effect).
+    proj = model.model.multi_modal_projector.mm_input_projection_weight
+    with torch.no_grad():
+        proj.normal_(0.0, proj.shape[0] ** -0.5)
+    ip = Gemma3ImageProcessorPil(size={"height": image_size, "width": image_size})
+    processor = Gemma3Processor(image_processor=ip, tokenizer=tok, image_seq_length=tokens,
+                                chat_template=_GEMMA3_STYLE_TEMPLATE)
+    return model, processor
