@@ -185,7 +185,10 @@ def test_action_norms_divide_by_token_and_word_counts(loaded):
     torch.testing.assert_close(per_word, total.log_likelihoods / words)
 
 
-@pytest.mark.parametrize("family", ["idefics", "llava"], ids=["idefics", "llava"])
+LORA_FAMILIES = ["idefics", "llava", "qwen2_vl", "qwen2_5_vl", "qwen3_vl", "gemma3"]
+
+
+@pytest.mark.parametrize("family", LORA_FAMILIES, ids=LORA_FAMILIES)
 def test_lora_gradients_through_the_prefix_equal_the_full_path(tiny_model_dir, family):
     lm = load_model(str(tiny_model_dir(family)))
     peft_model = apply_lora(lm.model, lm.family, r=4)

@@ -251,6 +251,12 @@ def dry_run_report(cfg: VLMConfig, num_actions: int) -> dict[str, Any]:
     cls = AutoModelForImageTextToText if family.is_vlm else AutoModelForCausalLM
     with init_empty_weights():
         base = cls.from_config(config, trust_remote_code=cfg.trust_remote_code)
+    # Built under init_empty_weights, tied input/output embeddings stay two tensors
+    # (transformers 5.27; its patched register_parameter copies the shared one): tie them
+    # outside it, as from_pretrained does, or a tied model (Qwen2.5-VL-3B, Gemma 3) counts
+    # its embedding twice.
+    base.tie_weights()
+    with init_empty_weights():
         base_params = sum(p.numel() for p in base.parameters())
         base_bytes = weight_bytes(base, quant, dtype)
         peft_model = apply_lora(base, family, r=cfg.lora_r, alpha=cfg.lora_alpha,
@@ -264,6 +270,7 @@ def dry_run_report(cfg: VLMConfig, num_actions: int) -> dict[str, Any]:
     return {
         "family": family.name,
         "model": source,
+        "base_params": base_params,
         "total_params": base_params + lora + value,
         "trainable_params": lora + value,
         "lora_params": lora,

@@ -492,13 +492,13 @@ def _build(family, size, tok, text_kw, image_id, image_size, patch_size, patches
 def build_qwen_vl(family: str, size: TinySize, tok, text_kw: dict):
     """A random Qwen2-VL / Qwen2.5-VL / Qwen3-VL and its processor around ``tok``.
 
-    Patches of 8 px merged 2 x 2; ``min_pixels``/``max_pixels`` keep an image between
-    16 x 16 and 64 x 64 px, so a 40 x 40 image is resized to 48 x 48: a 6 x 6 patch grid,
-    3 x 3 = 9 image tokens whose M-RoPE positions span only 3 steps (that difference from
-    1-D positions is what the exactness tests exercise). ``mrope_section`` splits the 8
-    rotary frequencies between time, height and width. The processor is
-    :class:`vlmagent.models.processors.QwenVLImageProcessor` (the real ones cannot be
-    built without torchvision); it saves the same files a hub checkpoint has.
+    Patches of 4 px merged 2 x 2; ``min_pixels``/``max_pixels`` keep an image between
+    16 x 16 and 64 x 64 px (sides rounded to multiples of 8), so a 40 x 40 image is a
+    10 x 10 patch grid, 5 x 5 = 25 image tokens whose M-RoPE positions span only 5 steps
+    (that difference from 1-D positions is what the exactness tests exercise).
+    ``mrope_section`` splits the 8 rotary frequencies between time, height and width.
+    The processor is :class:`vlmagent.models.processors.QwenVLImageProcessor` (the real
+    ones cannot be built without torchvision); it saves the files a hub checkpoint has.
     """
     from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import (
         Qwen2VLImageProcessorPil,
@@ -506,7 +506,7 @@ def build_qwen_vl(family: str, size: TinySize, tok, text_kw: dict):
 
     from vlmagent.models.processors import QwenVLImageProcessor
 
-    patch, merge = 8, 2
+    patch, merge = 4, 2
     ids = {name: tok.convert_tokens_to_ids(t) for name, t in (
         ("image_token_id", "<|image_pad|>"), ("video_token_id", "<|video_pad|>"),
         ("vision_start_token_id", "<|vision_start|>"),
@@ -555,10 +555,10 @@ def build_gemma3(size: TinySize, tok, text_kw: dict, image_size: int, patch_size
     Two layers, one sliding-window (window 24 tokens, shorter than the test prompts, so
     the sliding masks matter) and one global, as Gemma 3's 5:1 pattern in miniature.
     4 image tokens (the 4 x 4 patches average-pooled 2 x 2); the image projection, which
-    the library initializes to zero, is drawn at random. ``final_logit_softcapping``
-    is set (1.0, strong) although the model class does not apply it (see
-    :mod:`vlmagent.models.families`): the exactness tests then show scoring does as the
-    model does.
+    the library initializes to zero, is drawn at random. ``final_logit_softcapping`` is
+    set (0.5: strong for logits of up to about 1) although the model class does not apply
+    it (see :mod:`vlmagent.models.families`): the exactness tests then show that scoring
+    does as the model does.
     """
     import torch
     from transformers import Gemma3Config, Gemma3ForConditionalGeneration, Gemma3Processor
@@ -570,7 +570,7 @@ def build_gemma3(size: TinySize, tok, text_kw: dict, image_size: int, patch_size
                 query_pre_attn_scalar=head_dim, sliding_window=24,
                 layer_types=["sliding_attention", "full_attention"][: size.layers]
                 + ["full_attention"] * max(0, size.layers - 2),
-                final_logit_softcapping=1.0)
+                final_logit_softcapping=0.5)
     cfg = Gemma3Config(
         text_config=text,
         vision_config=dict(model_type="siglip_vision_model", vision_use_head=False,
