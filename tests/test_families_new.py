@@ -204,3 +204,27 @@ def test_dry_run_on_the_published_configs_counts_the_real_model(name, cls, publi
     assert report["lora_params"] == text.num_hidden_layers * 64 * ((h + q) + 2 * (h + kv))
     assert report["value_head_params"] == h * 1024 + 1024 + 1024 * 512 + 512 + 513
     assert report["total_params"] == published + report["trainable_params"]
+
+
+# ----------------------------------------------------------------- the train command
+@pytest.mark.parametrize("family", NEW, ids=NEW)
+def test_train_command_runs_and_its_checkpoint_rebuilds(tiny_model_dir, tmp_path, family):
+    """``vlmagent train --env fetch --model DIR``: the same path as a hub id, one update."""
+    from vlmagent.checkpoint import rebuild_agent
+
+    out = tmp_path / "run"
+    res = CliRunner().invoke(app, [
+        "train", "--env", "fetch", "--model", str(tiny_model_dir(family)), "--total-steps", "8",
+        "--num-envs", "2", "--num-steps", "4", "--image-size", "48", "--lora-r", "4",
+        "--eval-every", "0", "--final-eval-episodes", "0", "--out", str(out), "--json"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.output.strip().splitlines()[-1])
+    assert summary["status"] == "completed" and summary["global_step"] == 8
+    agent = rebuild_agent(out / "final")
+    assert agent.describe()["family"] == family
+    obs = {"image": np.stack([np.asarray(image(0).resize((48, 48)))] * 2),
+           "text": [TEXT, "I see:\n- a wall 1 step to my north"]}
+    with torch.no_grad():
+        logits, value = agent.policy(obs)
+    assert logits.shape == (2, 5) and value.shape == (2,)
+    assert torch.isfinite(logits).all() and (logits[0] - logits[1]).abs().max() > 1e-4
