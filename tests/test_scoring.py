@@ -16,7 +16,8 @@ from vlmagent.models.lora import apply_lora, lora_parameters
 from vlmagent.prompts import PromptBuilder
 from vlmagent.scoring import ActionScorer
 
-FAMILIES = ["idefics", "idefics2", "idefics3", "smolvlm", "llava", "llama"]
+FAMILIES = ["idefics", "idefics2", "idefics3", "smolvlm", "llava", "llama",
+            "qwen2_vl", "qwen2_5_vl", "qwen3_vl", "gemma3"]
 TEXTS = [
     "I took action noop.\nI see:\n- a wall 1 step to my north",
     "Possible game actions are: move forward, pick up, move left, move right, move back.\n"
@@ -184,7 +185,10 @@ def test_action_norms_divide_by_token_and_word_counts(loaded):
     torch.testing.assert_close(per_word, total.log_likelihoods / words)
 
 
-@pytest.mark.parametrize("family", ["idefics", "llava"], ids=["idefics", "llava"])
+LORA_FAMILIES = ["idefics", "llava", "qwen2_vl", "qwen2_5_vl", "qwen3_vl", "gemma3"]
+
+
+@pytest.mark.parametrize("family", LORA_FAMILIES, ids=LORA_FAMILIES)
 def test_lora_gradients_through_the_prefix_equal_the_full_path(tiny_model_dir, family):
     lm = load_model(str(tiny_model_dir(family)))
     peft_model = apply_lora(lm.model, lm.family, r=4)
