@@ -616,6 +616,10 @@ class ActionScorer:
             return {}
         return self._model_images(enc.image_inputs)
 
+    def _text_config(self) -> Any:
+        cfg = self.hf_model.config
+        return cfg.get_text_config() if hasattr(cfg, "get_text_config") else cfg
+
     def _pad_id(self) -> int:
         pid = self.tokenizer.pad_token_id
         return int(pid if pid is not None else (self.tokenizer.eos_token_id or 0))
