@@ -212,6 +212,15 @@ DryRunOpt = Annotated[
 ]
 EpisodesOpt = Annotated[int, typer.Option("--episodes", help="Evaluation episodes.")]
 GreedyOpt = Annotated[bool, typer.Option("--greedy", help="Take the most likely action.")]
+HtmlOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--html",
+        help="Write one self-contained HTML page of the episodes, step by step: the image "
+        "(also as the model received it), description, prompt, action probabilities "
+        "(log-likelihoods for a VLM), value, reward. Arrow keys move between steps.",
+    ),
+]
 
 
 def vlm_options(
@@ -274,9 +283,10 @@ def print_stats(console: Any, row: dict[str, Any], title: str) -> None:
 
 
 def run_episodes(
-    agent: Any, env: str, episodes: int, seed: int, greedy: bool, env_opts: dict, quiet: bool
+    agent: Any, env: str, episodes: int, seed: int, greedy: bool, env_opts: dict, quiet: bool,
+    record: int = 0,
 ) -> Any:
-    """evaluate() with a rich progress bar (none with ``quiet``)."""
+    """evaluate() with a rich progress bar (none with ``quiet``); ``record``: see evaluate()."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from vlmagent.evaluate import evaluate
@@ -305,7 +315,32 @@ def run_episodes(
             greedy=greedy,
             env_options=env_opts,
             on_episode=on_episode,
+            record=record,
         )
+
+
+def _check_html(html: Path | None) -> None:
+    if html is not None:
+        from vlmagent.viewer import check_html_path
+
+        check_html_path(html)
+
+
+def _write_html(html: Path | None, stats: Any, policy: Any, title: str,
+                row: dict[str, Any]) -> int | None:
+    """The episode page of ``stats.records`` (when ``--html`` was given); its size in bytes."""
+    if html is None:
+        return None
+    from vlmagent.viewer import result_meta, write_episode_report
+
+    size = write_episode_report(html, stats.records, policy, title=title, meta=result_meta(row))
+    row["html"] = str(html)
+    return size
+
+
+def _say_html(console: Any, html: Path | None, size: int | None) -> None:
+    if html is not None and size is not None:
+        console.print(f"html: {html} ({size / 1e6:.2f} MB)", highlight=False)
 
 
 # ------------------------------------------------------------------ describe
@@ -431,12 +466,14 @@ def zeroshot(
     image_size: ImageSizeOpt = 224,
     fov: FovOpt = 1,
     actions: ActionsOpt = "macro",
+    html: HtmlOpt = None,
 ) -> None:
     """Evaluate the untrained VLM (no PPO) or the random agent on fixed evaluation seeds."""
     from vlmagent.envs import resolve
 
     if episodes < 1:
         raise VlmAgentError(f"--episodes must be >= 1, not {episodes}")
+    _check_html(html)
     if agent not in ("vlm", "random"):
         raise VlmAgentError(f"--agent must be 'vlm' or 'random' for zeroshot, not {agent!r}")
     _, env = resolve(env)
@@ -476,11 +513,13 @@ def zeroshot(
         else _nullcontext()
     ):
         policy = make_agent(agent, env=env, env_options=env_opts, **opts)
-    stats = run_episodes(policy, env, episodes, seed, greedy, env_opts, quiet=json_)
+    stats = run_episodes(policy, env, episodes, seed, greedy, env_opts, quiet=json_,
+                         record=episodes if html else 0)
     from vlmagent import runs
 
     model_id = runs.agent_model(policy)
     row = runs.result_row("zeroshot", env, agent, model_id, seed, greedy, stats)
+    size = _write_html(html, stats, policy, f"{env}: {agent} zero-shot", row)
     out = out or Path("runs") / "zeroshot" / f"{env.replace('/', '_')}-{agent}-seed{seed}"
     from vlmagent.fileio import write_json_atomic
 
@@ -490,6 +529,7 @@ def zeroshot(
         return
     print_stats(console, row, f"{env}: {agent} zero-shot ({model_id or 'uniform'})")
     console.print(f"results: {out / 'result.json'}", highlight=False)
+    _say_html(console, html, size)
 
 
 def _nullcontext():
@@ -639,19 +679,30 @@ def train(
     image_size: ImageSizeOpt = 224,
     fov: FovOpt = 1,
     actions: ActionsOpt = "macro",
+    html: Annotated[
+        Path | None,
+        typer.Option(
+            "--html",
+            help="Write the closing held-out evaluation's first episodes as one "
+            "self-contained HTML page, step by step (see eval --html).",
+        ),
+    ] = None,
 ) -> None:
     """Train a VLM (LoRA adapters + value head) or a CNN agent with PPO."""
     from vlmagent import runs
 
+    _check_html(html)
     if resume is not None:
         result = (
             runs.continue_training(
-                resume, total_steps=total_steps, on_update=None, tensorboard=tensorboard
+                resume, total_steps=total_steps, on_update=None, tensorboard=tensorboard,
+                html=html,
             )
             if json_
             else _with_progress(
                 lambda cb: runs.continue_training(
-                    resume, total_steps=total_steps, on_update=cb, tensorboard=tensorboard
+                    resume, total_steps=total_steps, on_update=cb, tensorboard=tensorboard,
+                    html=html,
                 )
             )
         )
@@ -693,6 +744,9 @@ def train(
         checkpoint_every=checkpoint_every,
     )
     config = runs.ppo_config(agent, preset, overrides)
+    if html is not None and config.final_eval_episodes < 1 and not dry_run:
+        raise VlmAgentError("--html shows the closing held-out evaluation: it needs "
+                            "--final-eval-episodes of at least 1")
     if agent == "vlm":
         opts = vlm_options(
             model,
@@ -746,6 +800,7 @@ def train(
             agent_options=opts,
             on_update=cb,
             tensorboard=tensorboard,
+            html=html,
         )
 
     result = start(None) if json_ else _with_progress(start)
@@ -809,6 +864,7 @@ def _finish_training(result: Any, json_: bool) -> None:
                     "checkpoint": str(result.checkpoint),
                     "last_metrics": result.last_metrics,
                     "heldout": result.heldout,
+                    "html": None if result.html is None else str(result.html),
                 }
             )
         )
@@ -836,7 +892,8 @@ def _print_report(report: dict[str, Any]) -> None:
         "Examples:\n\n"
         "  vlmagent eval --checkpoint runs/train/fetch-vlm-seed1/final\n\n"
         "  vlmagent eval --checkpoint runs/train/fetch-vlm-seed1 --episodes 100 --json\n\n"
-        "  vlmagent eval --checkpoint runs/train/fetch-vlm-seed1/final --gif episode.gif"
+        "  vlmagent eval --checkpoint runs/train/fetch-vlm-seed1/final --gif episode.gif\n\n"
+        "  vlmagent eval --checkpoint runs/train/fetch-vlm-seed1 --episodes 3 --html report.html"
     ),
 )
 @user_errors
@@ -861,17 +918,20 @@ def eval_(
         Path | None,
         typer.Option("--out", help="Result folder (default: runs/eval/ENV-AGENT-seedS)."),
     ] = None,
+    html: HtmlOpt = None,
 ) -> None:
     """Evaluate a trained checkpoint on the fixed evaluation seeds."""
     from vlmagent import runs
 
     if episodes < 1:
         raise VlmAgentError(f"--episodes must be >= 1, not {episodes}")
+    _check_html(html)
     console = _console()
     with console.status("loading checkpoint...", spinner="dots") if not json_ else _nullcontext():
         policy, info = runs.load_for_eval(checkpoint)
     env, env_opts = info["env"], dict(info.get("env_options") or {})
-    stats = run_episodes(policy, env, episodes, seed, greedy, env_opts, quiet=json_)
+    stats = run_episodes(policy, env, episodes, seed, greedy, env_opts, quiet=json_,
+                         record=episodes if html else 0)
     row = runs.result_row(
         "eval",
         env,
@@ -888,6 +948,8 @@ def eval_(
 
         record_gif(policy, env, gif, seed=seed, greedy=greedy, env_options=env_opts)
         row["gif"] = str(gif)
+    size = _write_html(html, stats, policy,
+                       f"{env}: {policy.kind} checkpoint at step {info.get('global_step')}", row)
     out = out or Path("runs") / "eval" / f"{env.replace('/', '_')}-{policy.kind}-seed{seed}"
     from vlmagent.fileio import write_json_atomic
 
@@ -899,6 +961,7 @@ def eval_(
     console.print(f"results: {out / 'result.json'}", highlight=False)
     if gif is not None:
         console.print(f"gif: {gif}", highlight=False)
+    _say_html(console, html, size)
 
 
 # ------------------------------------------------------------------ compare
@@ -908,7 +971,8 @@ def eval_(
         "  vlmagent compare runs/train runs/zeroshot --out fig2.png\n\n"
         "  vlmagent compare --env fetch --env frozenlake --env gotoredballgrey "
         "--agents vlm,zeroshot,cnn,random --seeds 3 --total-steps 20000\n\n"
-        "  vlmagent compare runs/compare --json"
+        "  vlmagent compare runs/compare --json\n\n"
+        "  vlmagent compare runs/train runs/zeroshot --html report.html"
     )
 )
 @user_errors
@@ -950,10 +1014,19 @@ def compare(
     ] = "metrics",
     json_: JsonOpt = False,
     image_size: ImageSizeOpt = 224,
+    html: Annotated[
+        Path | None,
+        typer.Option(
+            "--html",
+            help="Also write the figure, the tables and the findings as one self-contained "
+            "HTML page.",
+        ),
+    ] = None,
 ) -> None:
     """The paper's Figure 2: return vs env steps per env and agent, mean +- std over seeds."""
     from vlmagent import compare as cmp
 
+    _check_html(html)
     if env:
         grid_dir = out or Path("runs") / "compare"
         png = grid_dir / "compare.png"
@@ -975,6 +1048,12 @@ def compare(
         png = out or Path("runs") / "compare.png"
         paths = list(run_dirs)
     result = cmp.compare(paths, png, smooth=smooth, source=source)
+    size = None
+    if html is not None:
+        from vlmagent.viewer import write_compare_report
+
+        size = write_compare_report(html, result)
+        result["html"] = str(html)
     if json_:
         typer.echo(json.dumps(result))
         return
@@ -988,6 +1067,7 @@ def compare(
         folder = Path(result["png"]).parent
         console.print(f"findings: {folder / 'findings.md'}, {folder / 'findings.json'}",
                       highlight=False)
+    _say_html(console, html, size)
 
 
 def _run_grid(

@@ -521,25 +521,41 @@ def findings(groups: Sequence[Group]) -> list[dict[str, Any]]:
     return rows
 
 
-def _fmt_t(t: float) -> str:
-    if math.isnan(t):
+def _fmt(value: float | None, spec: str) -> str:
+    """``value`` formatted, or ``n/a`` for a missing one (None or NaN: JSON-safe rows)."""
+    return "n/a" if value is None or math.isnan(value) else format(value, spec)
+
+
+def _fmt_t(t: float | None) -> str:
+    if t is None or math.isnan(t):
         return "n/a"
     return ("+inf" if t > 0 else "-inf") if math.isinf(t) else f"{t:.1f}"
+
+
+#: Columns of :func:`findings_markdown` (and of the HTML report's findings table).
+FINDINGS_COLUMNS = ("env", "finding", "a", "b", "mean a", "mean b", "a - b", "stderr", "t",
+                    "95% CI", "n")
+
+
+def findings_cells(row: dict[str, Any]) -> list[str]:
+    """One finding as text cells under :data:`FINDINGS_COLUMNS` (a row of :func:`findings`
+    or its JSON-safe copy, where a missing number is None)."""
+    lo, hi = row["ci95"]
+    return [
+        row["env"], row["claim"], row["a"], row["b"], _fmt(row["mean_a"], ".3f"),
+        _fmt(row["mean_b"], ".3f"), _fmt(row["mean_diff"], "+.3f"), _fmt(row["stderr"], ".3f"),
+        _fmt_t(row["t"]), f"[{_fmt(lo, '+.3f')}, {_fmt(hi, '+.3f')}]", str(row["n"]),
+    ]
 
 
 def findings_markdown(rows: Sequence[dict[str, Any]]) -> str:
     """The findings as a Markdown table (what the README's findings table is)."""
     lines = [
-        "| env | finding | a | b | mean a | mean b | a - b | stderr | t | 95% CI | n |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| " + " | ".join(FINDINGS_COLUMNS) + " |",
+        "|" + "---|" * len(FINDINGS_COLUMNS),
     ]
     for r in rows:
-        lo, hi = r["ci95"]
-        lines.append(
-            f"| {r['env']} | {r['claim']} | {r['a']} | {r['b']} | {r['mean_a']:.3f} | "
-            f"{r['mean_b']:.3f} | {r['mean_diff']:+.3f} | {r['stderr']:.3f} | {_fmt_t(r['t'])} | "
-            f"[{lo:+.3f}, {hi:+.3f}] | {r['n']} |"
-        )
+        lines.append("| " + " | ".join(findings_cells(r)) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -598,31 +614,41 @@ def summary_table(groups: Sequence[Group]) -> list[dict[str, Any]]:
     return rows
 
 
-def render_tables(rows: Sequence[dict[str, Any]]) -> list[Table]:
-    """One ``rich.table.Table`` per env (title = env) from ``summary_table`` rows."""
-    from rich.table import Table
+#: Columns of one env's summary table (:func:`render_tables`, the HTML report).
+SUMMARY_COLUMNS = ("Agent", "Final return", "Success", "Steps to 50%", "Steps to 90%", "Seeds")
+
+
+def summary_cells(row: dict[str, Any]) -> list[str]:
+    """One :func:`summary_table` row as text cells under :data:`SUMMARY_COLUMNS`."""
 
     def steps(value: int | None) -> str:
         return "never" if value is None else f"{value:,}"
+
+    success = row["success_rate"]
+    return [
+        row["label"],
+        f"{row['final_mean']:.3f} ± {row['final_std']:.3f}",
+        "-" if success is None else f"{success:.0%}",
+        steps(row["steps_to_50"]),
+        steps(row["steps_to_90"]),
+        str(row["seeds"]),
+    ]
+
+
+def render_tables(rows: Sequence[dict[str, Any]]) -> list[Table]:
+    """One ``rich.table.Table`` per env (title = env) from ``summary_table`` rows."""
+    from rich.table import Table
 
     tables: dict[str, Table] = {}
     for row in rows:
         table = tables.get(row["env"])
         if table is None:
             table = Table(title=row["env"])
-            table.add_column("Agent")
-            for name in ("Final return", "Success", "Steps to 50%", "Steps to 90%", "Seeds"):
+            table.add_column(SUMMARY_COLUMNS[0])
+            for name in SUMMARY_COLUMNS[1:]:
                 table.add_column(name, justify="right")
             tables[row["env"]] = table
-        success = row["success_rate"]
-        table.add_row(
-            row["label"],
-            f"{row['final_mean']:.3f} ± {row['final_std']:.3f}",
-            "-" if success is None else f"{success:.0%}",
-            steps(row["steps_to_50"]),
-            steps(row["steps_to_90"]),
-            str(row["seeds"]),
-        )
+        table.add_row(*summary_cells(row))
     return list(tables.values())
 
 

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from vlmagent.errors import VlmAgentError
-from vlmagent.evaluate import eval_seeds
+from vlmagent.evaluate import evaluate
 
 PANEL_WIDTH = 260
 BAR_COLOR = (70, 130, 220)
@@ -44,46 +44,32 @@ def record_gif(
     seed: int = 0,
     greedy: bool = False,
     env_options: dict[str, Any] | None = None,
-    max_steps: int = 500,
     frame_ms: int = 400,
 ) -> int:
     """Play the first evaluation episode of ``seed`` and write it to ``path``; returns steps.
 
-    Actions are sampled like :func:`vlmagent.evaluate.evaluate` does (same seed, same
+    The episode is recorded by :func:`vlmagent.evaluate.evaluate` (same seed, same
     Generator), so the GIF shows episode 0 of ``vlmagent eval --seed S``.
     """
-    import torch
-
-    from vlmagent.envs import make_env
-
     path = Path(path)
     if path.suffix.lower() != ".gif":
         raise VlmAgentError(f"--gif needs a .gif file name, not {path.name!r}")
-    env = make_env(env_name, **(env_options or {}))
-    names = list(env.get_wrapper_attr("action_names"))
-    env_seed = eval_seeds(seed, 1)[0]
-    obs, _ = env.reset(seed=env_seed)
-    rng = torch.Generator().manual_seed(env_seed)
-    frames, total, steps = [], 0.0, 0
-    done = False
-    while not done and steps < max_steps:
-        batch = {"image": obs["image"][None], "text": [obs["text"]]}
-        probs = agent.action_probs(batch)[0].cpu()
-        a = int(probs.argmax()) if greedy else int(torch.multinomial(probs, 1, generator=rng))
-        frames.append(
-            draw_frame(obs["image"], names, probs.numpy(), a, f"step {steps}  return {total:.2f}")
-        )
-        obs, reward, terminated, truncated, _ = env.step(a)
-        total += float(reward)
-        steps += 1
-        done = terminated or truncated
+    stats = evaluate(agent, env_name, episodes=1, seed=seed, greedy=greedy,
+                     env_options=env_options, num_envs=1, record=1)
+    episode = stats.records[0]
+    names = list(agent.action_names)
+    frames, total = [], 0.0
+    for t, step in enumerate(episode.steps):
+        frames.append(draw_frame(step.image, names, step.probs, step.action,
+                                 f"step {t}  return {total:.2f}"))
+        total += step.reward
     frames.append(
         draw_frame(
-            obs["image"],
+            episode.final_image,
             names,
             np.zeros(len(names)),
             None,
-            f"end: step {steps}  return {total:.2f}",
+            f"end: step {episode.length}  return {total:.2f}",
         )
     )
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -92,5 +78,4 @@ def record_gif(
         tmp, format="GIF", save_all=True, append_images=frames[1:], duration=frame_ms, loop=0
     )
     tmp.replace(path)
-    env.close()
-    return steps
+    return episode.length

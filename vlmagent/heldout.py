@@ -135,10 +135,12 @@ def starting_policy_stats(agent: Any, env: str, *, episodes: int, seed: int = 0,
 
 
 def final_vs_start(agent: Any, env: str, *, episodes: int, seed: int = 0, greedy: bool = False,
-                   env_options: dict[str, Any] | None = None, use_cache: bool = True) -> HeldOut:
-    """Evaluate ``agent`` and its starting policy on the same held-out episodes."""
+                   env_options: dict[str, Any] | None = None, use_cache: bool = True,
+                   record: int = 0) -> HeldOut:
+    """Evaluate ``agent`` and its starting policy on the same held-out episodes; the final
+    policy's first ``record`` episodes are kept step by step (``final.records``)."""
     final = evaluate(agent, env, episodes=episodes, seed=seed, greedy=greedy,
-                     env_options=env_options)
+                     env_options=env_options, record=record)
     base, label, cached = starting_policy_stats(
         agent, env, episodes=episodes, seed=seed, greedy=greedy, env_options=env_options,
         use_cache=use_cache)

@@ -65,8 +65,10 @@ def start_training(
     agent_options: dict[str, Any],
     on_update: Callable[[dict[str, Any]], None] | None = None,
     tensorboard: bool = False,
+    html: Path | None = None,
 ) -> Any:
-    """Train a new agent into ``out_dir``; returns the trainer's TrainResult."""
+    """Train a new agent into ``out_dir``; returns the trainer's TrainResult. ``html``: the
+    episode page of the closing held-out evaluation (:mod:`vlmagent.viewer`)."""
     from vlmagent.ppo.trainer import train
 
     agent = build_agent(agent_kind, env, env_options, agent_options, config.seed)
@@ -78,6 +80,7 @@ def start_training(
         env_options=env_options,
         on_update=on_update,
         tensorboard=tensorboard,
+        html=html,
     )
 
 
@@ -87,13 +90,16 @@ def continue_training(
     total_steps: int | None = None,
     on_update: Callable[[dict[str, Any]], None] | None = None,
     tensorboard: bool = False,
+    html: Path | None = None,
 ) -> Any:
-    """Resume ``run_dir`` exactly from its latest checkpoint."""
+    """Resume ``run_dir`` exactly from its latest checkpoint (``html``: as
+    :func:`start_training`)."""
     from vlmagent.ppo.trainer import resume
 
     if not Path(run_dir).exists():
         raise VlmAgentError(f"nothing to resume: {run_dir} does not exist")
-    return resume(run_dir, total_steps=total_steps, on_update=on_update, tensorboard=tensorboard)
+    return resume(run_dir, total_steps=total_steps, on_update=on_update, tensorboard=tensorboard,
+                  html=html)
 
 
 def result_row(

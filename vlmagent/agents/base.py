@@ -14,9 +14,11 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from contextlib import AbstractContextManager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 from torch.distributions import Categorical
@@ -24,11 +26,37 @@ from torch.distributions import Categorical
 Obs = Mapping[str, Any]
 
 
+@dataclass
+class Inspection:
+    """What a policy saw and computed for a batch of B observations (the episode viewer's
+    data, from :meth:`Agent.inspect`)."""
+
+    #: (B, A) fp32 action probabilities: exactly what :meth:`Agent.action_probs` returns.
+    probs: torch.Tensor
+    #: (B,) value estimates V(s), or None when the agent has none (the random agent).
+    values: torch.Tensor | None
+    #: (B, A) the logits under their own name when they mean more than logits (the VLM's
+    #: are each action's log-likelihood, Eq. 1); None otherwise.
+    scores: torch.Tensor | None
+    #: Per observation: the state prompt the policy read (None: it reads no text).
+    state_prompts: list[str | None]
+    #: Per observation: the model's full input text, one per action (None: no text).
+    model_prompts: list[list[str] | None]
+    #: Per observation: the image as the model received it, uint8 (h, w, 3) after its own
+    #: resizing (None: it reads no image, or the image cannot be shown as one picture).
+    model_images: list[np.ndarray | None]
+
+
 class Agent(nn.Module):
     """Base class of all policies. Subclasses set ``action_names`` and implement ``policy``."""
 
     #: Name used in checkpoints and result files ("vlm", "cnn", "random").
     kind: str = "agent"
+    #: Whether ``policy``'s values are an estimate (the random agent's zeros are not).
+    has_value: bool = True
+    #: What ``policy``'s logits are, when they are more than logits (the VLM's: each
+    #: action's log-likelihood); None for plain logits.
+    score_name: str | None = None
 
     def __init__(self, action_names: Sequence[str]) -> None:
         super().__init__()
@@ -88,6 +116,35 @@ class Agent(nn.Module):
         """The policy's action probabilities, (B, A)."""
         logits, _ = self.policy(obs)
         return torch.softmax(logits.float(), dim=-1)
+
+    @torch.no_grad()
+    def inspect(self, obs: Obs) -> Inspection:
+        """:meth:`action_probs` from the same forward, with what the viewer shows beside it:
+        values, scores, prompts and the images as the model received them."""
+        logits, values = self.policy(obs)
+        logits = logits.float()
+        texts = [str(t) for t in obs["text"]]
+        return Inspection(
+            probs=torch.softmax(logits, dim=-1).cpu(),
+            values=values.float().cpu() if self.has_value else None,
+            scores=logits.cpu() if self.score_name else None,
+            state_prompts=[self.state_prompt(t) for t in texts],
+            model_prompts=[self.model_prompts(t) for t in texts],
+            model_images=self.model_images(obs),
+        )
+
+    def state_prompt(self, text: str) -> str | None:
+        """The state prompt the policy reads for description ``text`` (None: no text)."""
+        return None
+
+    def model_prompts(self, text: str) -> list[str] | None:
+        """The model's full input text for ``text``, one per action (None: no text)."""
+        return None
+
+    def model_images(self, obs: Obs) -> list[np.ndarray | None]:
+        """Each observation's image as the model received it, uint8 (h, w, 3), or None per
+        observation where the model reads no image (the default)."""
+        return [None] * len(obs["text"])
 
     def trainable_groups(self) -> dict[str, list[nn.Parameter]]:
         """Trainable parameters by optimizer group: ``{"policy": [...], "value": [...]}``.

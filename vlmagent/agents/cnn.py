@@ -83,6 +83,12 @@ class CNNAgent(Agent):
         hidden = self.network(self._pixels(obs))  # (B, hidden)
         return self.actor(hidden), self.critic(hidden).squeeze(-1)  # (B, A), (B,)
 
+    def model_images(self, obs: Obs) -> list[np.ndarray | None]:
+        """The frames the network reads (area-resized to ``image_size``), as uint8."""
+        x = self._pixels(obs)  # (B, 3, S, S) in [0, 1]
+        frames = (x * 255.0).round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1)
+        return list(frames.cpu().numpy())
+
     def trainable_groups(self) -> dict[str, list[nn.Parameter]]:
         return {
             "policy": [*self.network.parameters(), *self.actor.parameters()],

@@ -21,6 +21,7 @@ class RandomAgent(Agent):
     makes runs reproducible."""
 
     kind = "random"
+    has_value = False
 
     def __init__(self, action_names: Sequence[str]) -> None:
         super().__init__(action_names)

@@ -37,6 +37,31 @@ from vlmagent.scoring import ActionScorer, EncodedStates, merge_encoded
 VALUE_HEAD_FILE = "value_head.safetensors"
 #: States whose encodings the agent keeps (two PPO rollouts of the paper's 4 x 128).
 ENCODE_CACHE_SIZE = 1024
+#: What the policy's logits are, per ``action_norm``.
+SCORE_NAMES = {"sum": "log-likelihood (Eq. 1)", "token": "log-likelihood per token",
+               "word": "log-likelihood per word"}
+
+
+def pixels_to_image(pixel_values: torch.Tensor, image_processor: Any) -> np.ndarray | None:
+    """One state's ``pixel_values`` back to the uint8 (h, w, 3) picture the vision tower
+    reads: the processor's normalization and rescaling undone, nothing else.
+
+    Tiled inputs (Idefics2/3, SmolVLM: (tiles, 3, h, w)) show their last tile, the whole
+    image downscaled; inputs that are not channel-first pictures (Qwen2-VL's flattened
+    patches) give None.
+    """
+    pv = pixel_values.detach().float().cpu()
+    if pv.ndim < 3 or pv.shape[-3] != 3:
+        return None
+    x = pv.reshape(-1, *pv.shape[-3:])[-1]  # (3, h, w)
+    if getattr(image_processor, "do_normalize", False):
+        mean = torch.as_tensor(image_processor.image_mean, dtype=torch.float32).view(-1, 1, 1)
+        std = torch.as_tensor(image_processor.image_std, dtype=torch.float32).view(-1, 1, 1)
+        x = x * std + mean
+    scale = (float(getattr(image_processor, "rescale_factor", 1 / 255))
+             if getattr(image_processor, "do_rescale", True) else 1 / 255)
+    x = (x / scale).round().clamp(0, 255).to(torch.uint8)
+    return x.permute(1, 2, 0).numpy()
 
 
 def value_head_parameters(hidden: int) -> int:
@@ -159,6 +184,30 @@ class VLMAgent(Agent):
         if self.prompts.use_image and images is None:
             raise VlmAgentError("this agent uses images but the observation has none")
         return self.scorer.score_encoded(self._encode(images, texts))
+
+    @property
+    def score_name(self) -> str:  # type: ignore[override]
+        """The logits are each action prompt's log-likelihood, after ``action_norm``."""
+        return SCORE_NAMES[self.cfg.action_norm]
+
+    def state_prompt(self, text: str) -> str:
+        return self.prompts.state_prompt(text)
+
+    def model_prompts(self, text: str) -> list[str]:
+        return self.action_prompts(text)
+
+    def model_images(self, obs: Obs) -> list[np.ndarray | None]:
+        """The images after the processor's resizing, from the encoding cache (a state just
+        scored is not encoded again)."""
+        texts = list(obs["text"])
+        if not self.prompts.use_image or obs.get("image") is None:
+            return [None] * len(texts)
+        enc = self._encode(obs["image"], texts)
+        if enc.image_inputs is None or "pixel_values" not in enc.image_inputs:
+            return [None] * len(texts)
+        ip = getattr(self.loaded.processor, "image_processor", None)
+        pv = enc.image_inputs["pixel_values"]
+        return [pixels_to_image(pv[b], ip) for b in range(len(texts))]
 
     def action_log_likelihoods(self, obs: Obs) -> torch.Tensor:
         """(B, A) float64 log-likelihood of each action prompt, after ``action_norm``."""

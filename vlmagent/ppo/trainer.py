@@ -87,6 +87,8 @@ from vlmagent.ppo.runio import STATE_VERSION, Checkpoints, RunLock, RunWriter, S
 
 #: metrics.jsonl keys that depend on wall-clock time (differ between identical runs).
 TIMING_KEYS = ("sps",)
+#: Episodes of the closing held-out evaluation that ``train --html`` shows step by step.
+HTML_EPISODES = 5
 #: TensorBoard tags, CleanRL's names.
 TB_TAGS = {
     "mean_return": "charts/episodic_return",
@@ -121,6 +123,8 @@ class TrainResult:
     heldout: dict[str, Any] | None = None
     """The final policy against the starting policy on held-out episodes
     (:meth:`vlmagent.heldout.HeldOut.to_dict`; also ``heldout.json``), when evaluated."""
+    html: Path | None = None
+    """The episode page of the final policy's held-out episodes, when asked for."""
 
     @property
     def interrupted(self) -> bool:
@@ -136,6 +140,8 @@ class TrainResult:
         done = f"trained {self.global_step} steps; final checkpoint in {self.checkpoint}"
         if self.heldout is not None:
             done += "\n" + self.heldout["summary"]
+        if self.html is not None:
+            done += f"\nepisodes step by step: {self.html}"
         return done
 
 
@@ -421,14 +427,25 @@ def _crossed(step: int, prev: int, every: int) -> bool:
 
 
 def _final_vs_start(agent: Agent, env_name: str, config: PPOConfig,
-                    env_options: dict[str, Any], out_dir: Path) -> dict[str, Any]:
-    """Compare the final policy with the starting one on held-out episodes (heldout.json)."""
+                    env_options: dict[str, Any], out_dir: Path,
+                    html: Path | None = None) -> dict[str, Any]:
+    """Compare the final policy with the starting one on held-out episodes (heldout.json);
+    with ``html``, also write the final policy's first :data:`HTML_EPISODES` episodes there
+    as an episode page (:mod:`vlmagent.viewer`)."""
     from vlmagent.heldout import final_vs_start
 
     held = final_vs_start(agent, env_name, episodes=config.final_eval_episodes,
                           seed=config.eval_seed, greedy=config.eval_greedy,
-                          env_options=env_options)
+                          env_options=env_options, record=HTML_EPISODES if html else 0)
     agent.train()
+    if html is not None:
+        from vlmagent.viewer import write_episode_report
+
+        write_episode_report(html, held.final.records, agent,
+                             title=f"{env_name}: {agent.kind} after {config.total_steps} steps",
+                             meta={"run": str(out_dir), "env": env_name, "agent": agent.kind,
+                                   "eval seed": config.eval_seed, "greedy": config.eval_greedy,
+                                   "held-out result": held.line})
     row = json_safe({"eval_seed": config.eval_seed, "greedy": config.eval_greedy,
                   **held.to_dict()})
     write_text_atomic(out_dir / "heldout.json", json.dumps(row, indent=2) + "\n")
@@ -445,6 +462,7 @@ def train(
     on_update: Callable[[dict[str, Any]], None] | None = None,
     tensorboard: bool = False,
     accelerator: Any = None,
+    html: Path | None = None,
 ) -> TrainResult:
     """Train ``agent`` on ``env_name`` with PPO from scratch, writing into ``out_dir``.
 
@@ -458,6 +476,7 @@ def train(
     episodes that finished during the update's rollout (``null`` when none did), the
     losses and diagnostics averaged over its minibatches, ``lr``/``value_lr`` used, and
     ``sps`` (steps per second since this call started; timing, see ``TIMING_KEYS``).
+    ``html``: write the closing held-out evaluation's first episodes as an episode page.
     """
     out_dir = Path(out_dir)
     acc = accelerator if accelerator is not None else make_accelerator()
@@ -479,6 +498,7 @@ def train(
             on_update=on_update,
             tensorboard=tensorboard,
             accelerator=acc,
+            html=html,
         )
 
 
@@ -512,6 +532,7 @@ def resume(
     on_update: Callable[[dict[str, Any]], None] | None = None,
     tensorboard: bool = False,
     accelerator: Any = None,
+    html: Path | None = None,
 ) -> TrainResult:
     """Continue the run in ``run_dir`` from its latest checkpoint, exactly.
 
@@ -560,6 +581,7 @@ def resume(
             tensorboard=tensorboard,
             accelerator=acc,
             resume_state=resume_state,
+            html=html,
         )
 
 
@@ -603,8 +625,16 @@ def train_loop(
     tensorboard: bool = False,
     accelerator: Any = None,
     resume_state: dict[str, Any] | None = None,
+    html: Path | None = None,
 ) -> TrainResult:
     """The loop behind :func:`train` and :func:`resume`."""
+    if html is not None:
+        from vlmagent.viewer import check_html_path
+
+        check_html_path(html)
+        if config.final_eval_episodes < 1:
+            raise VlmAgentError("--html shows the closing held-out evaluation: it needs "
+                                "--final-eval-episodes of at least 1")
     acc = accelerator if accelerator is not None else make_accelerator()
     rank, world, is_main = acc.process_index, acc.num_processes, acc.is_main_process
     steps_per_update = config.batch_size * world
@@ -701,10 +731,10 @@ def train_loop(
         save(ckpts.final_path)
         heldout = None
         if is_main and config.final_eval_episodes > 0:
-            heldout = _final_vs_start(agent, env_name, config, env_options, out_dir)
+            heldout = _final_vs_start(agent, env_name, config, env_options, out_dir, html)
         acc.wait_for_everyone()
         return TrainResult("completed", counters["global_step"], out_dir, ckpts.final_path,
-                           last_metrics, heldout)
+                           last_metrics, heldout, html if is_main else None)
     except KeyboardInterrupt:
         # A second signal, mid-update: nothing consistent to save; the last checkpoint
         # (or none: the run restarts from step 0 on --resume) stays as it was.
