@@ -68,15 +68,29 @@ def _e(value: Any) -> str:
     return html.escape(str(value), quote=True)
 
 
-def png_data_uri(image: np.ndarray) -> str:
-    """A uint8 (h, w, 3) image as a ``data:image/png;base64,...`` URI (lossless; the
-    gridworlds' flat colours compress well)."""
+def png_bytes(image: np.ndarray) -> bytes:
+    """A uint8 (h, w, 3) image as PNG, lossless. An image of at most 256 colours (every
+    gridworld frame: 20-120) is stored as an exact palette image, half the size of RGB."""
     from PIL import Image
 
+    rgb = np.ascontiguousarray(image, dtype=np.uint8)
+    packed = (rgb[..., 0].astype(np.uint32) << 16) | (rgb[..., 1].astype(np.uint32) << 8) \
+        | rgb[..., 2]
+    colours, index = np.unique(packed.ravel(), return_inverse=True)
+    if len(colours) <= 256:
+        im = Image.fromarray(index.reshape(packed.shape).astype(np.uint8), mode="P")
+        palette = np.stack([colours >> 16, (colours >> 8) & 255, colours & 255], axis=1)
+        im.putpalette(palette.astype(np.uint8).ravel().tolist())
+    else:
+        im = Image.fromarray(rgb)
     buf = io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8)).save(buf, format="PNG",
-                                                                       optimize=True)
-    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
+    im.save(buf, format="PNG", optimize=True)
+    return buf.getvalue()
+
+
+def png_data_uri(image: np.ndarray) -> str:
+    """A uint8 (h, w, 3) image as a ``data:image/png;base64,...`` URI (see :func:`png_bytes`)."""
+    return "data:image/png;base64," + base64.b64encode(png_bytes(image)).decode("ascii")
 
 
 def _img(image: np.ndarray, cls: str, alt: str) -> str:
