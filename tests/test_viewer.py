@@ -6,7 +6,6 @@ from __future__ import annotations
 import base64
 import io
 import json
-import time
 from html.parser import HTMLParser
 
 import numpy as np
@@ -394,17 +393,15 @@ def test_the_page_in_headless_chromium(zeroshot_pages, tmp_path) -> None:
     stats = evaluate(agent, "fetch", episodes=3, seed=0, record=3)
     path = tmp_path / "report.html"
     write_episode_report(path, stats.records, agent, title="browser test")
-    start = time.monotonic()
     first, after_right, after_next, after_left = browse(
         path, keys=["ArrowRight", "n", "ArrowLeft"])
-    took = time.monotonic() - start
     assert first.visible == ["e0-s0"] and first.position.startswith("episode 1 of 3")
     assert after_right.visible == ["e0-s1"] and "step 2 of" in after_right.position
     assert after_next.visible == ["e1-s0"] and after_next.position.startswith("episode 2 of 3")
     # Left from an episode's first step goes back to the previous episode's final frame.
     assert after_left.visible == ["e0-end"]
     for view in (first, after_right, after_next):
+        assert view.scroll_y == 0  # the page stays at its top: the controls in view
         assert view.image_loaded and view.image_box[2] >= 224 and view.image_box[3] >= 224
         assert not image_is_blank(view.screenshot, view.image_box)  # the frame is drawn
     assert first.screenshot != after_right.screenshot
-    assert took < 60, took

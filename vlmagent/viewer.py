@@ -111,9 +111,9 @@ def _flag(value: bool) -> str:
 
 
 def _meta_table(meta: Mapping[str, Any]) -> str:
-    rows = "".join(f"<tr><th>{_e(k)}</th><td>{_e(v)}</td></tr>" for k, v in meta.items()
-                   if v is not None)
-    return f'<table class="meta">{rows}</table>' if rows else ""
+    items = "".join(f"<div><dt>{_e(k)}</dt><dd>{_e(v)}</dd></div>" for k, v in meta.items()
+                    if v is not None)
+    return f'<dl class="meta">{items}</dl>' if items else ""
 
 
 def _prompt_block(step: StepRecord) -> str:
@@ -212,7 +212,8 @@ body{font:14px/1.4 system-ui,sans-serif;margin:0 1.2em 2em;color:#1d1d1f;backgro
 h1{font-size:1.3em;margin:.6em 0 .3em}h2{font-size:1.1em;margin:.4em 0}
 h3{font-size:1em;margin:.5em 0}h4{margin:.6em 0 .2em;font-size:.9em;color:#555}
 table{border-collapse:collapse}td,th{padding:2px 8px;text-align:left;vertical-align:top}
-table.meta th{color:#555;font-weight:normal}
+dl.meta{display:flex;flex-wrap:wrap;gap:2px 18px;margin:0 0 8px}dl.meta div{display:flex;gap:6px}
+dl.meta dt{color:#666}dl.meta dd{margin:0}
 table.grid td,table.grid th{border:1px solid #ddd}
 #episodes tr.current{background:#fff3d6}#episodes button{font:inherit}
 nav.controls{position:sticky;top:0;background:#f4f4f6;padding:6px 8px;margin:8px 0;
@@ -260,7 +261,8 @@ _SCRIPT = """
     position.textContent = "episode " + (e + 1) + " of " + episodes.length + " \\u00b7 " +
       (s === last ? "final observation" : "step " + (s + 1) + " of " + last);
     document.body.dataset.current = here.id;
-    try { history.replaceState(null, "", "#" + here.id); } catch (err) { /* file: quirks */ }
+    // "#at=ID", not "#ID": a fragment naming an element would scroll the page to it.
+    try { history.replaceState(null, "", "#at=" + here.id); } catch (err) { /* file: */ }
   }
   const nav = {
     "next-step": () => st < steps[ep].length - 1 ? show(ep, st + 1) : show(ep + 1, 0),
@@ -282,7 +284,7 @@ _SCRIPT = """
     b.addEventListener("click", () => nav[b.dataset.nav]()));
   document.querySelectorAll("button[data-episode]").forEach(b =>
     b.addEventListener("click", () => show(Number(b.dataset.episode), 0)));
-  const start = document.getElementById(location.hash.slice(1));
+  const start = document.getElementById(location.hash.replace(/^#(at=)?/, ""));
   if (start && start.matches("article.step")) {
     show(Number(start.dataset.episode), Number(start.dataset.step));
   } else {
@@ -447,6 +449,8 @@ class PageView:
     image_box: tuple[int, int, int, int]
     #: Whether that image decoded (``complete`` and a natural width above 0).
     image_loaded: bool
+    #: How far the page is scrolled down, in CSS pixels.
+    scroll_y: int
     #: The viewport as PNG bytes.
     screenshot: bytes
 
@@ -458,7 +462,7 @@ _PROBE = """(() => {
   const r = img ? img.getBoundingClientRect() : {x: 0, y: 0, width: 0, height: 0};
   return {visible: shown.map(a => a.id),
           position: document.getElementById("position").textContent,
-          box: [r.x, r.y, r.width, r.height].map(Math.round),
+          box: [r.x, r.y, r.width, r.height].map(Math.round), scroll: window.scrollY,
           loaded: !!img && img.complete && img.naturalWidth > 0};
 })()"""
 
@@ -477,7 +481,7 @@ def browse(path: Path | str, keys: Sequence[str] = (), *, width: int = 1280,
         probe = browser.evaluate(_PROBE)
         x, y, w, h = probe["box"]
         return PageView(list(probe["visible"]), str(probe["position"]), (x, y, w, h),
-                        bool(probe["loaded"]), shot)
+                        bool(probe["loaded"]), int(probe["scroll"]), shot)
 
     with Chromium(width=width, height=height) as browser:
         browser.open(Path(path))
