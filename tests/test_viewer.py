@@ -405,3 +405,14 @@ def test_the_page_in_headless_chromium(zeroshot_pages, tmp_path) -> None:
         assert view.image_loaded and view.image_box[2] >= 224 and view.image_box[3] >= 224
         assert not image_is_blank(view.screenshot, view.image_box)  # the frame is drawn
     assert first.screenshot != after_right.screenshot
+
+
+def test_a_browser_that_does_not_start_is_an_error_not_a_hang(tmp_path) -> None:
+    from vlmagent.chromium import Chromium, DevToolsError
+
+    fake = tmp_path / "chromium"
+    fake.write_text("#!/bin/sh\nexit 1\n")
+    fake.chmod(0o755)
+    with pytest.raises(DevToolsError), Chromium(binary=str(fake), timeout=10):
+        pass
+

@@ -17,6 +17,7 @@ import json
 import os
 import select
 import shutil
+import signal
 import subprocess
 import tempfile
 import time
@@ -61,6 +62,7 @@ class Chromium:
         self.width, self.height, self.timeout = int(width), int(height), float(timeout)
         self._proc: subprocess.Popen[bytes] | None = None
         self._profile: tempfile.TemporaryDirectory[str] | None = None
+        self._to_browser = self._from_browser = -1
         self._buf = b""
         self._next_id = 0
         self._events: list[dict[str, Any]] = []
@@ -68,7 +70,11 @@ class Chromium:
 
     # ---------------------------------------------------------------- process
     def __enter__(self) -> Chromium:
-        self.start()
+        try:
+            self.start()
+        except BaseException:
+            self.close()  # no browser or profile left behind by a failed start
+            raise
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -94,11 +100,14 @@ class Chromium:
             "--remote-debugging-pipe", f"--user-data-dir={self._profile.name}",
             f"--window-size={self.width},{self.height}", "about:blank",
         ]
-        self._proc = subprocess.Popen(args, preexec_fn=child_fds, close_fds=False,
-                                      stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                      stderr=subprocess.DEVNULL)
-        os.close(to_browser_r)
-        os.close(from_browser_w)
+        try:
+            # Its own process group, so that a forced stop also ends its renderers.
+            self._proc = subprocess.Popen(args, preexec_fn=child_fds, close_fds=False,
+                                          start_new_session=True, stdin=subprocess.DEVNULL,
+                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        finally:  # the child's ends: only the child keeps them open
+            os.close(to_browser_r)
+            os.close(from_browser_w)
         targets = self.call("Target.getTargets")["targetInfos"]
         pages = [t for t in targets if t.get("type") == "page"]
         target = pages[0]["targetId"] if pages else self.call(
@@ -120,14 +129,13 @@ class Chromium:
             try:
                 self._proc.wait(timeout=10)
             except subprocess.TimeoutExpired:
-                self._proc.kill()
+                os.killpg(self._proc.pid, signal.SIGKILL)
                 self._proc.wait()
             self._proc = None
-            for fd in (self._to_browser, self._from_browser):
-                try:
-                    os.close(fd)
-                except OSError:
-                    pass
+        for fd in (self._to_browser, self._from_browser):
+            if fd >= 0:
+                os.close(fd)
+        self._to_browser = self._from_browser = -1
         if self._profile is not None:
             self._profile.cleanup()
             self._profile = None
