@@ -46,7 +46,8 @@ def check_html_path(path: Path | str, option: str = "--html") -> Path:
         raise VlmAgentError(f"{option} needs an .html file name, not {path.name!r}")
     parent = path.parent
     if not parent.is_dir():
-        raise VlmAgentError(f"{option} {path}: folder {parent} does not exist")
+        why = "is a file, not a folder" if parent.exists() else "does not exist"
+        raise VlmAgentError(f"{option} {path}: folder {parent} {why}")
     if not os.access(parent, os.W_OK):
         raise VlmAgentError(f"{option} {path}: folder {parent} is not writable")
     return path
