@@ -2,6 +2,7 @@
 signal stops training at the next update boundary with that update saved (issue 13, and
 the stop flag of issue 12)."""
 
+import contextlib
 import json
 import os
 import re
@@ -199,3 +200,108 @@ def test_a_truncated_checkpoint_file_is_one_line(tmp_path, name):
     target.write_bytes(target.read_bytes()[: max(1, target.stat().st_size // 3)])
     one_line_error(cli("eval", "--checkpoint", run / "final", "--episodes", "1"),
                    r"cannot|malformed|damaged|not valid")
+
+
+# ------------------------------------------------------------ damaged or odd run folders
+
+
+def test_a_damaged_old_checkpoint_is_skipped_with_a_warning(tmp_path, capsys):
+    from vlmagent.checkpoint import latest_checkpoint
+
+    run = tmp_path / "run"
+    train(agent(), EMPTY, config(checkpoint_every=64), run, env_options=SMALL)
+    (run / "checkpoints" / "step-64" / "vlmagent.json").write_text("garbage")
+    assert latest_checkpoint(run).path == run / "final"
+    assert "skipping damaged checkpoint" in capsys.readouterr().err
+    res = cli("eval", "--checkpoint", run, "--episodes", "1")
+    assert res.exit_code == 0, res.output
+
+
+def test_leftover_temporary_folders_are_removed_on_resume(tmp_path):
+    run = tmp_path / "run"
+    train(agent(), EMPTY, config(checkpoint_every=128), run, env_options=SMALL,
+          on_update=lambda m: (_ for _ in ()).throw(KeyboardInterrupt) if m["update"] == 2
+          else None)
+    stale = [run / "checkpoints" / ".step-192.tmp-999-abcd1234", run / ".final.tmp-999-ef"]
+    for p in stale:
+        p.mkdir(parents=True)
+        (p / "adapter_model.safetensors").write_bytes(b"half")
+    assert resume(run).status == "completed"
+    assert not any(p.exists() for p in stale)
+
+
+def test_a_run_folder_inside_a_checkpoint_is_refused(tmp_path):
+    run = tmp_path / "run"
+    train(agent(), EMPTY, config(total_steps=64), run, env_options=SMALL)
+    with pytest.raises(VlmAgentError, match="inside the checkpoint folder"):
+        train(agent(), EMPTY, config(total_steps=64), run / "final" / "x", env_options=SMALL)
+
+
+def test_a_state_file_that_is_not_ours_is_refused_without_torchs_hint(tmp_path):
+    run = tmp_path / "run"
+    train(agent(), EMPTY, config(total_steps=64), run, env_options=SMALL)
+    torch.save({"obj": RunLock(run)}, run / "final" / "trainer_state.pt")  # not plain data
+    with pytest.raises(VlmAgentError, match="is not a vlmagent trainer state") as err:
+        resume(run, total_steps=128)
+    assert "weights_only" not in str(err.value)
+
+
+def test_resuming_with_another_thread_count_says_it_is_not_bit_exact(tmp_path, capsys):
+    run = tmp_path / "run"
+    train(agent(), EMPTY, config(checkpoint_every=64), run, env_options=SMALL,
+          on_update=lambda m: (_ for _ in ()).throw(KeyboardInterrupt))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(threads + 1)
+    try:
+        resume(run)
+    finally:
+        torch.set_num_threads(threads)
+    assert "not bit for bit" in capsys.readouterr().err
+
+
+DISK_FULL = """
+import resource, sys
+from dataclasses import replace
+from vlmagent.agents.cnn import CNNAgent
+from vlmagent.envs import action_names
+from vlmagent.errors import VlmAgentError
+from vlmagent.ppo.config import preset
+from vlmagent.ppo.trainer import seed_everything, train
+seed_everything(3)
+agent = CNNAgent(action_names("{env}"), image_size=40, hidden_size=32)
+config = replace(preset("default", "cnn"), num_envs=2, num_steps=32, total_steps=256,
+                 num_minibatches=2, update_epochs=1, checkpoint_every=64, seed=3)
+resource.setrlimit(resource.RLIMIT_FSIZE, ({limit}, {limit}))  # a nearly full disk
+try:
+    train(agent, "{env}", config, sys.argv[1], env_options={{"image_size": 40}})
+except VlmAgentError as exc:
+    print("ERROR", exc)
+    sys.exit(2)
+"""
+
+
+def test_a_full_disk_is_one_line_and_keeps_the_last_good_checkpoint(tmp_path):
+    """A file-size limit in a child process (EFBIG, as ENOSPC: a write that cannot
+    complete) while it writes its checkpoints: one line, exit 2, and whatever checkpoint
+    it finished before is complete and loadable."""
+    import signal as _signal
+    import subprocess
+    import sys
+
+    from vlmagent.checkpoint import latest_checkpoint
+
+    script = tmp_path / "full.py"
+    # The CNN's weights file is ~100 kB: the first checkpoint's fits, a larger write not.
+    script.write_text(DISK_FULL.format(env=EMPTY, limit=60_000))
+    run = tmp_path / "run"
+    proc = subprocess.run([sys.executable, str(script), str(run)], capture_output=True,
+                          text=True, timeout=240,
+                          preexec_fn=lambda: _signal.signal(_signal.SIGXFSZ, _signal.SIG_IGN))
+    assert proc.returncode == 2, proc.stdout + proc.stderr[-2000:]
+    assert "ERROR" in proc.stdout and "Traceback" not in proc.stdout + proc.stderr
+    assert re.search(r"while writing|cannot write", proc.stdout), proc.stdout
+    leftovers = [p for p in run.rglob(".*tmp-*")]
+    assert not leftovers
+    with contextlib.suppress(VlmAgentError):  # no checkpoint at all is also consistent
+        ckpt = latest_checkpoint(run)
+        rebuild_agent(ckpt)

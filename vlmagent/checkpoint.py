@@ -24,6 +24,7 @@ import json
 import os
 import re
 import shutil
+import sys
 import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -71,6 +72,12 @@ class Checkpoint:
         try:
             return torch.load(path, map_location="cpu", weights_only=True)
         except Exception as exc:  # noqa: BLE001  (any unpickling failure is a bad file)
+            if "Weights only load failed" in str(exc):
+                # Not torch's hint to retry unsafely: the file is simply not ours.
+                raise VlmAgentError(
+                    f"cannot read {path}: it is not a vlmagent trainer state (damaged, or "
+                    "holding objects other than tensors and plain data); it was not loaded"
+                ) from None
             raise VlmAgentError(f"cannot read {path}: {_first_line(exc)}") from None
 
 
@@ -273,7 +280,11 @@ def latest_checkpoint(run_dir: Path) -> Checkpoint:
         candidates.append(run_dir / "final")
     best: Checkpoint | None = None
     for path in candidates:
-        ckpt = load_checkpoint(path)
+        try:
+            ckpt = load_checkpoint(path)
+        except VlmAgentError as exc:  # one damaged checkpoint must not block the others
+            print(f"warning: skipping damaged checkpoint {path}: {exc}", file=sys.stderr)
+            continue
         if ckpt.resumable and (best is None or ckpt.global_step >= best.global_step):
             best = ckpt
     if best is None:

@@ -36,7 +36,7 @@ def write_text_atomic(path: Path, text: str) -> None:
 
 def write_error(exc: OSError, path: Path) -> VlmAgentError:
     """The one-line error for a failed write of ``path`` (nothing half-written is left)."""
-    if exc.errno == errno.ENOSPC:
+    if exc.errno in (errno.ENOSPC, errno.EFBIG):
         return VlmAgentError(f"no space left on device while writing {path}")
     if isinstance(exc, (NotADirectoryError, FileExistsError)):
         return VlmAgentError(f"cannot write {path}: a file is in the way of its folder")

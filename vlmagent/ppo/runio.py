@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from safetensors import SafetensorError
 
 from vlmagent.checkpoint import save_checkpoint
 from vlmagent.errors import VlmAgentError
@@ -85,6 +86,23 @@ class RunLock:
 
     def __exit__(self, *exc: Any) -> None:
         self.release()
+
+
+def clean_stale_temporaries(run_dir: Path) -> list[Path]:
+    """Remove the half-written checkpoint folders a killed process left behind
+    (``.step-N.tmp-PID-*``, ``.final.tmp-*``, ``.*.old-*``). Call it holding the run
+    folder's lock: then no live writer owns them. Returns what was removed."""
+    import shutil
+
+    removed = []
+    for parent in (Path(run_dir), Path(run_dir) / "checkpoints"):
+        if not parent.is_dir():
+            continue
+        for p in parent.iterdir():
+            if p.is_dir() and p.name.startswith(".") and (".tmp-" in p.name or ".old-" in p.name):
+                shutil.rmtree(p, ignore_errors=True)
+                removed.append(p)
+    return removed
 
 
 def truncate_jsonl(path: Path, max_step: int) -> None:
@@ -209,6 +227,9 @@ class Checkpoints:
             "version": STATE_VERSION,
             **counters,
             "world_size": self.world,
+            # Bit-exact resume holds at the same thread count and device (see _start_state).
+            "torch_threads": torch.get_num_threads(),
+            "device": str(self.agent.device),
             "optimizer": optimizer.state_dict() if optimizer is not None else None,
             "scheduler": scheduler.state_dict() if scheduler is not None else None,
             "ranks": rank_states,
@@ -216,19 +237,27 @@ class Checkpoints:
         try:
             return save_checkpoint(path, self.agent, state,
                                    {**self.meta, "global_step": counters["global_step"]})
-        except (OSError, RuntimeError) as exc:
+        except (OSError, RuntimeError, SafetensorError) as exc:
             if _disk_full(exc):
                 raise VlmAgentError(
                     f"no space left on device while writing checkpoint {path}; "
+                    "the previous checkpoints are intact"
+                ) from None
+            if isinstance(exc, OSError) or "I/O error" in str(exc):
+                raise VlmAgentError(
+                    f"cannot write checkpoint {path}: {str(exc).strip().splitlines()[0]}; "
                     "the previous checkpoints are intact"
                 ) from None
             raise
 
 
 def _disk_full(exc: BaseException) -> bool:
+    """ENOSPC, or EFBIG (a file-size limit: the same for a writer), from any layer."""
     import errno
 
-    return getattr(exc, "errno", None) == errno.ENOSPC or "No space left" in str(exc)
+    text = str(exc)
+    return (getattr(exc, "errno", None) in (errno.ENOSPC, errno.EFBIG)
+            or "No space left" in text or "File too large" in text)
 
 
 class StopSignals:

@@ -58,6 +58,7 @@ import copy
 import json
 import math
 import random
+import sys
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
@@ -83,7 +84,14 @@ from vlmagent.ppo.loss import (
     value_loss,
 )
 from vlmagent.ppo.rollout import EnvRunner, Rollout, collect_rollout
-from vlmagent.ppo.runio import STATE_VERSION, Checkpoints, RunLock, RunWriter, StopSignals
+from vlmagent.ppo.runio import (
+    STATE_VERSION,
+    Checkpoints,
+    RunLock,
+    RunWriter,
+    StopSignals,
+    clean_stale_temporaries,
+)
 
 #: metrics.jsonl keys that depend on wall-clock time (differ between identical runs).
 TIMING_KEYS = ("sps",)
@@ -479,6 +487,12 @@ def train(
     ``html``: write the closing held-out evaluation's first episodes as an episode page.
     """
     out_dir = Path(out_dir)
+    for parent in (out_dir, *list(out_dir.parents)[:3]):
+        if (parent / "vlmagent.json").is_file():
+            raise VlmAgentError(
+                f"--out {out_dir} is inside the checkpoint folder {parent}; pick a run "
+                "folder outside it"
+            )
     acc = accelerator if accelerator is not None else make_accelerator()
     with _locked(out_dir, acc):
         taken = (out_dir / "config.json").exists()
@@ -520,6 +534,8 @@ def _locked(run_dir: Path, acc: Any) -> Iterator[None]:
     if error:
         raise VlmAgentError(error)
     try:
+        if acc.is_main_process:
+            clean_stale_temporaries(run_dir)
         yield
     finally:
         lock.release()
@@ -647,7 +663,7 @@ def train_loop(
     out_dir = Path(out_dir)
     optimizer, scheduler, params = _optimizer(agent, config, num_updates, acc.device, world)
     runner, perm_rng, counters = _start_state(env_name, env_options, config, rank, world,
-                                              optimizer, scheduler, resume_state)
+                                              optimizer, scheduler, resume_state, agent.device)
     counters["update"] = min(counters["update"], num_updates)
     run_config = {
         "env": env_name,
@@ -775,7 +791,7 @@ def _optimizer(agent: Agent, config: PPOConfig, num_updates: int, device: Any, w
 
 def _start_state(env_name: str, env_options: dict[str, Any], config: PPOConfig, rank: int,
                  world: int, optimizer: Any, scheduler: Any,
-                 resume_state: dict[str, Any] | None
+                 resume_state: dict[str, Any] | None, acc_device: Any = "cpu"
                  ) -> tuple[EnvRunner, np.random.Generator, dict[str, int]]:
     """This process's envs, RNGs and counters: fresh (seeded) or from a checkpoint."""
     from vlmagent.envs import make_vec_env
@@ -805,6 +821,13 @@ def _start_state(env_name: str, env_options: dict[str, Any], config: PPOConfig, 
         # This rank was not in the checkpoint (more processes now): fresh envs.
         seed_everything(config.seed + rank + counters["global_step"])
         runner = EnvRunner(envs, [s + counters["global_step"] for s in seeds])
+    saved_threads, threads = resume_state.get("torch_threads"), torch.get_num_threads()
+    saved_device = resume_state.get("device")
+    if rank == 0 and ((saved_threads not in (None, threads))
+                      or (saved_device not in (None, str(acc_device)))):
+        print(f"note: checkpointed with {saved_threads} torch threads on {saved_device}, "
+              f"resuming with {threads} on {acc_device}: the run continues to numerical "
+              "precision (about 1e-8 in the losses), not bit for bit", file=sys.stderr)
     if int(resume_state.get("world_size", world)) != world:
         # Another number of processes: count updates by steps (not exact any more).
         counters["update"] = counters["global_step"] // (config.batch_size * world)
