@@ -179,6 +179,102 @@ def _overlapping(offsets: Sequence[Sequence[int]], start: int, end: int) -> list
     return [i for i, (s, e) in enumerate(offsets) if e > s and s < end and e > start]
 
 
+#: Largest fp32 slice of an output-embedding matrix :func:`head_logits` makes at once
+#: (64 MiB: 4096 vocabulary rows of a 4096-wide model), so a large bf16 ``lm_head`` is
+#: never copied to fp32 whole.
+LOGIT_CHUNK_BYTES = 64 * 2**20
+
+
+class _WideLinear(torch.autograd.Function):
+    """``hidden @ weight.T + bias`` in at least fp32, ``chunk`` weight rows at a time.
+
+    Only ``hidden`` (N x H, few rows) and the weight itself are kept for backward; the
+    backward recomputes the fp32 slices, so no fp32 copy of the weight outlives a chunk.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, hidden: torch.Tensor, weight: torch.Tensor,
+                bias: torch.Tensor | None, chunk: int) -> torch.Tensor:
+        wide = torch.promote_types(torch.promote_types(hidden.dtype, weight.dtype),
+                                   torch.float32)
+        h = hidden.to(wide)
+        out = torch.empty(*hidden.shape[:-1], weight.shape[0], dtype=wide,
+                          device=hidden.device)  # (N, V)
+        for i in range(0, weight.shape[0], chunk):
+            out[..., i:i + chunk] = h @ weight[i:i + chunk].to(wide).T
+        if bias is not None:
+            out += bias.to(wide)
+        ctx.save_for_backward(hidden, weight)
+        ctx.chunk, ctx.wide = chunk, wide
+        ctx.bias_dtype = None if bias is None else bias.dtype
+        return out
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        hidden, weight = ctx.saved_tensors
+        chunk, wide = ctx.chunk, ctx.wide
+        grad = grad.to(wide)
+        grad_h = grad_w = grad_b = None
+        if ctx.needs_input_grad[0]:
+            grad_h = torch.zeros(hidden.shape, dtype=wide, device=hidden.device)
+            for i in range(0, weight.shape[0], chunk):
+                grad_h += grad[..., i:i + chunk] @ weight[i:i + chunk].to(wide)
+            grad_h = grad_h.to(hidden.dtype)
+        if ctx.needs_input_grad[1]:
+            g2, h2 = grad.reshape(-1, grad.shape[-1]), hidden.reshape(-1, hidden.shape[-1])
+            grad_w = (g2.T @ h2.to(wide)).to(weight.dtype)
+        if ctx.needs_input_grad[2]:
+            grad_b = grad.reshape(-1, grad.shape[-1]).sum(0).to(ctx.bias_dtype)
+        return grad_h, grad_w, grad_b, None
+
+
+def _plain_linear(module: Any) -> bool:
+    """A ``torch.nn.Linear`` whose forward is the plain one, with a floating weight (not a
+    bitsandbytes layer, whose packed weight is an integer tensor, nor a LoRA wrapper)."""
+    return (isinstance(module, torch.nn.Linear) and type(module).forward is torch.nn.Linear.forward
+            and module.weight.is_floating_point())
+
+
+def _linear_pieces(head: Any) -> list[Any] | None:
+    """The plain linear maps whose outputs, concatenated, are ``head``'s output, or None
+    for a head that is something else (left to its own forward).
+
+    A plain ``nn.Linear`` is one piece. Idefics v1's ``IdeficsDecoupledLinear`` is
+    ``F.linear(x, weight, bias)`` followed by its ``additional_fc`` (the added vocabulary:
+    2 rows in idefics-9b) when ``out_additional_features > 0``: two pieces.
+    """
+    if _plain_linear(head):
+        return [head]
+    extra = int(getattr(head, "out_additional_features", 0) or 0)
+    if not (isinstance(head, torch.nn.Linear) and head.weight.is_floating_point()):
+        return None
+    if extra == 0 and type(head).forward.__qualname__ == "IdeficsDecoupledLinear.forward":
+        return [head]
+    additional = getattr(head, "additional_fc", None)
+    if extra > 0 and _plain_linear(additional):
+        return [head, additional]
+    return None
+
+
+def head_logits(head: Any, hidden: torch.Tensor, chunk_bytes: int = LOGIT_CHUNK_BYTES
+                ) -> torch.Tensor:
+    """The output head's logits of ``hidden`` (N, H), in fp32 or wider. (N, V)
+
+    A linear head (tied or not, with or without a bias) is applied as
+    ``hidden.float() @ weight.float().T``, the weight converted ``chunk_bytes`` at a time;
+    any other head (a LoRA-wrapped or quantized ``lm_head``) runs its own forward and
+    its output is upcast.
+    """
+    pieces = _linear_pieces(head)
+    if pieces is None:
+        return head(hidden).float()
+    outs = []
+    for lin in pieces:
+        rows = max(1, chunk_bytes // (4 * lin.weight.shape[1]))
+        outs.append(_WideLinear.apply(hidden, lin.weight, lin.bias, rows))
+    return outs[0] if len(outs) == 1 else torch.cat(outs, -1)
+
+
 class ActionScorer:
     """Scores action prompts with a (possibly LoRA-wrapped) Hugging Face model."""
 
@@ -211,6 +307,23 @@ class ActionScorer:
         self.mode = mode
         self.action_norm = action_norm
         self.value_input = value_input
+        if mode == "prefix":
+            self._check_prefix_attention()
+
+    def _check_prefix_attention(self) -> None:
+        """Refuse the packed prefix path on an attention kernel that cannot take its 4D
+        tree mask: FlashAttention (``attn_implementation="flash_attention_2"``, or 3)
+        takes only a 2D padding mask, so the actions' continuations would see each other
+        and the scores would be silently wrong. The text model's setting is what counts
+        (the vision tower gets no mask from us); transformers copies a top-level
+        ``attn_implementation`` onto the sub-configs."""
+        impl = getattr(self._text_config(), "_attn_implementation", None)
+        if isinstance(impl, str) and "flash" in impl:
+            raise VlmAgentError(
+                f"prefix scoring needs a 4D attention mask, which attn_implementation="
+                f"{impl!r} cannot take; use --scoring full, or load the model with "
+                "attn_implementation='sdpa'"
+            )
 
     # ----------------------------------------------------------------- model parts
     @property
@@ -422,10 +535,13 @@ class ActionScorer:
     def _token_logprobs(self, hidden: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
         """log P(target | hidden) for N rows: lm_head on only these rows. (N,)
 
-        The log-softmax runs in float64: in fp32 its rounding alone makes the two paths
+        The logits are computed in fp32 (at least) from the model-dtype hidden states and
+        weights (:func:`head_logits`): in bf16, ``lm_head`` in the model dtype rounds each
+        logit to bf16 (spacing 0.06-0.125 at |logit| 8-32) before the log-softmax. The
+        log-softmax runs in float64: in fp32 its rounding alone makes the two paths
         differ by ~1e-5 on a 10-token action; the rows are few, so it costs little.
         """
-        logits = self._lm_head()(hidden).double()  # (N, V)
+        logits = head_logits(self._lm_head(), hidden).double()  # (N, V)
         return logits.log_softmax(-1).gather(-1, targets[:, None]).squeeze(-1)
 
     # ----------------------------------------------------------------- scoring
@@ -476,6 +592,7 @@ class ActionScorer:
         return self._model_images({k: v[b:b + 1] for k, v in enc.image_inputs.items()})
 
     def _score_prefix(self, enc: EncodedStates) -> ScoreOutput:
+        self._check_prefix_attention()  # also when ``mode`` was switched after __init__
         dev = self._device
         b_count, a_count = enc.batch_size, enc.num_actions
         # Shared prefix per state: the actions' longest common token prefix, but never
