@@ -275,6 +275,17 @@ def head_logits(head: Any, hidden: torch.Tensor, chunk_bytes: int = LOGIT_CHUNK_
     return outs[0] if len(outs) == 1 else torch.cat(outs, -1)
 
 
+def shared_prefix_length(enc: EncodedStates, b: int) -> int:
+    """Tokens of state ``b``'s shared prefix in the packed row: the actions' longest
+    common token prefix, but never past the first action token (its logit comes from the
+    last prefix token)."""
+    # commonprefix compares any sequences element-wise (not only paths).
+    lcp = min(len(os.path.commonprefix(enc.seqs[b])), min(enc.act_start[b]))
+    if lcp <= enc.value_pos[b]:
+        raise VlmAgentError("the action prompts of a state diverge inside the state prompt")
+    return lcp
+
+
 class ActionScorer:
     """Scores action prompts with a (possibly LoRA-wrapped) Hugging Face model."""
 
@@ -595,15 +606,7 @@ class ActionScorer:
         self._check_prefix_attention()  # also when ``mode`` was switched after __init__
         dev = self._device
         b_count, a_count = enc.batch_size, enc.num_actions
-        # Shared prefix per state: the actions' longest common token prefix, but never
-        # past the first action token (its logit comes from the last prefix token).
-        plen = []
-        for b in range(b_count):
-            # commonprefix compares any sequences element-wise (not only paths).
-            lcp = min(len(os.path.commonprefix(enc.seqs[b])), min(enc.act_start[b]))
-            if lcp <= enc.value_pos[b]:
-                raise VlmAgentError("the action prompts of a state diverge inside the state prompt")
-            plen.append(lcp)
+        plen = [shared_prefix_length(enc, b) for b in range(b_count)]
 
         # One row per state: [prefix | continuation of action 0 | ... of action A-1 | pad].
         # ``segment`` is -2 on the prefix, the action's index on its continuation, -1 on

@@ -22,11 +22,11 @@ _EXPORTS = {
 __all__ = [*_EXPORTS, "dry_run_report"]
 
 
-def dry_run_report(cfg: Any, num_actions: int) -> dict[str, Any]:
+def dry_run_report(cfg: Any, num_actions: int, **options: Any) -> dict[str, Any]:
     """See :func:`vlmagent.agents.vlm.dry_run_report`."""
     from vlmagent.agents.vlm import dry_run_report as report
 
-    return report(cfg, num_actions)
+    return report(cfg, num_actions, **options)
 
 
 def __getattr__(name: str) -> Any:
