@@ -16,7 +16,8 @@ models. Checks:
 - ``throughput``: VLM-PPO steps/s and peak GPU memory (``torch.cuda.max_memory_allocated``)
   of a random-weight Idefics v1 model of about 1B parameters with the real idefics-9b
   layout (gated cross-attention every layer group, perceiver resampler), prefix vs full
-  scoring side by side, next to ``--dry-run``'s estimate when it gives one.
+  scoring side by side, next to ``--dry-run``'s estimate of the peak for the run's
+  minibatch (``dry_run_estimate_mb``, ``estimate_over_measured``).
 - ``accelerate``: ``accelerate launch --num_processes 1 -m vlmagent train`` for a few updates.
 
 Exit 0 only if every check passes; without CUDA one line says so and the exit code is 2.
@@ -189,6 +190,9 @@ def check_throughput(work: Path) -> dict[str, Any]:
         estimate = _dry_run_estimate(model_dir, mode, config)
         if estimate is not None:
             rows[mode]["dry_run_estimate_mb"] = round(estimate / 2**20, 1)
+            peak = rows[mode]["peak_gpu_mb"]
+            if peak:
+                rows[mode]["estimate_over_measured"] = round(estimate / 2**20 / peak, 2)
         del agent
         torch.cuda.empty_cache()
     return {"ok": True, **rows,
@@ -201,9 +205,12 @@ def _dry_run_estimate(model_dir: Path, mode: str, config: Any) -> float | None:
     from vlmagent.envs import action_names
     from vlmagent.models import dry_run_report
 
+    # The same minibatch as the run it is compared with (one minibatch's forward and
+    # backward is the peak of an update).
     report = dry_run_report(VLMConfig(model=str(model_dir), scoring=mode, device="cuda",
                                       dtype="bf16", quantize="4bit", lora_r=64),
-                            len(action_names(ENV)))
+                            len(action_names(ENV)), env=ENV,
+                            minibatch_size=config.batch_size // config.num_minibatches)
     return report.get("peak_train_bytes")
 
 
