@@ -638,27 +638,28 @@ class ActionScorer:
                     tgt_src.append(o + k - 1 if k > 0 else p - 1)
                     tgt_row.append(b * a_count + a)
                 o += n
-        query, key = segment[:, :, None], segment[:, None, :]
-        causal = torch.ones(lmax, lmax, dtype=torch.bool).tril()
+        # The (B, L, L) mask is built where the model runs: only the (B, L) rows cross
+        # from the host, not B * L^2 mask entries per call.
+        ids_d, seg_d = ids.to(dev), segment.to(dev)
+        query, key = seg_d[:, :, None], seg_d[:, None, :]
+        causal = torch.ones(lmax, lmax, dtype=torch.bool, device=dev).tril()
         sees_prefix = (key == -2) & (query != -1)
         same_action = (key == query) & (query >= 0)
         allowed = causal & (sees_prefix | same_action)  # (B, L, L)
         if self.family.bidirectional_image and enc.image_inputs is not None:
-            allowed |= self._same_image(ids)
-        allowed |= torch.eye(lmax, dtype=torch.bool)  # padding attends to itself (no NaN)
-        mask = self._layer_masks(allowed, pos)
+            allowed |= self._same_image(ids_d)
+        allowed |= torch.eye(lmax, dtype=torch.bool, device=dev)  # padding sees itself (no NaN)
+        mask = self._layer_masks(allowed, pos.to(dev))
 
         extra = self._prefix_extras(enc, rows, plen, lmax)
         rope_pos = pos
         if self.family.mrope and enc.image_inputs is not None:
             rope_pos = self._mrope_positions(ids, pos, segment, plen, enc.image_inputs)
-        hidden = self._run(ids.to(dev), mask, rope_pos.to(dev), extra).last_hidden_state
+        hidden = self._run(ids_d, mask, rope_pos.to(dev), extra).last_hidden_state
         value_h = self._value_features(hidden, enc.value_pos)  # (B, H) or (B, 2H)
-        tb = torch.tensor(tgt_b, device=dev)
-        lp = self._token_logprobs(hidden[tb, torch.tensor(tgt_src, device=dev)],
-                                  ids.to(dev)[tb, torch.tensor(tgt_p, device=dev)])  # (N,)
-        sums = torch.zeros(b_count * a_count, device=dev, dtype=lp.dtype).index_add(
-            0, torch.tensor(tgt_row, device=dev), lp)
+        tb, tsrc, tp, trow = torch.tensor([tgt_b, tgt_src, tgt_p, tgt_row], device=dev)  # 1 copy
+        lp = self._token_logprobs(hidden[tb, tsrc], ids_d[tb, tp])  # (N,)
+        sums = torch.zeros(b_count * a_count, device=dev, dtype=lp.dtype).index_add(0, trow, lp)
         return self._finish(sums.view(b_count, a_count), enc, value_h)
 
     def _same_image(self, ids: torch.Tensor) -> torch.Tensor:
@@ -677,8 +678,8 @@ class ActionScorer:
         dtype, dev = self._dtype, self._device
 
         def additive(ok: torch.Tensor) -> torch.Tensor:
-            return torch.zeros(ok.shape, dtype=dtype).masked_fill(
-                ~ok, torch.finfo(dtype).min)[:, None].to(dev)  # (B, 1, L, L)
+            return torch.zeros(ok.shape, dtype=dtype, device=dev).masked_fill(
+                ~ok.to(dev), torch.finfo(dtype).min)[:, None]  # (B, 1, L, L)
 
         text_cfg = self._text_config()
         types = set(getattr(text_cfg, "layer_types", None) or ())
