@@ -179,6 +179,113 @@ def _overlapping(offsets: Sequence[Sequence[int]], start: int, end: int) -> list
     return [i for i, (s, e) in enumerate(offsets) if e > s and s < end and e > start]
 
 
+#: Largest fp32 slice of an output-embedding matrix :func:`head_logits` makes at once
+#: (64 MiB: 4096 vocabulary rows of a 4096-wide model), so a large bf16 ``lm_head`` is
+#: never copied to fp32 whole.
+LOGIT_CHUNK_BYTES = 64 * 2**20
+
+
+class _WideLinear(torch.autograd.Function):
+    """``hidden @ weight.T + bias`` in at least fp32, ``chunk`` weight rows at a time.
+
+    Only ``hidden`` (N x H, few rows) and the weight itself are kept for backward; the
+    backward recomputes the fp32 slices, so no fp32 copy of the weight outlives a chunk.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, hidden: torch.Tensor, weight: torch.Tensor,
+                bias: torch.Tensor | None, chunk: int) -> torch.Tensor:
+        wide = torch.promote_types(torch.promote_types(hidden.dtype, weight.dtype),
+                                   torch.float32)
+        h = hidden.to(wide)
+        out = torch.empty(*hidden.shape[:-1], weight.shape[0], dtype=wide,
+                          device=hidden.device)  # (N, V)
+        for i in range(0, weight.shape[0], chunk):
+            out[..., i:i + chunk] = h @ weight[i:i + chunk].to(wide).T
+        if bias is not None:
+            out += bias.to(wide)
+        ctx.save_for_backward(hidden, weight)
+        ctx.chunk, ctx.wide = chunk, wide
+        ctx.bias_dtype = None if bias is None else bias.dtype
+        return out
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        hidden, weight = ctx.saved_tensors
+        chunk, wide = ctx.chunk, ctx.wide
+        grad = grad.to(wide)
+        grad_h = grad_w = grad_b = None
+        if ctx.needs_input_grad[0]:
+            grad_h = torch.zeros(hidden.shape, dtype=wide, device=hidden.device)
+            for i in range(0, weight.shape[0], chunk):
+                grad_h += grad[..., i:i + chunk] @ weight[i:i + chunk].to(wide)
+            grad_h = grad_h.to(hidden.dtype)
+        if ctx.needs_input_grad[1]:
+            g2, h2 = grad.reshape(-1, grad.shape[-1]), hidden.reshape(-1, hidden.shape[-1])
+            grad_w = (g2.T @ h2.to(wide)).to(weight.dtype)
+        if ctx.needs_input_grad[2]:
+            grad_b = grad.reshape(-1, grad.shape[-1]).sum(0).to(ctx.bias_dtype)
+        return grad_h, grad_w, grad_b, None
+
+
+def _plain_linear(module: Any) -> bool:
+    """A ``torch.nn.Linear`` whose forward is the plain one, with a floating weight (not a
+    bitsandbytes layer, whose packed weight is an integer tensor, nor a LoRA wrapper)."""
+    return (isinstance(module, torch.nn.Linear) and type(module).forward is torch.nn.Linear.forward
+            and module.weight.is_floating_point())
+
+
+def _linear_pieces(head: Any) -> list[Any] | None:
+    """The plain linear maps whose outputs, concatenated, are ``head``'s output, or None
+    for a head that is something else (left to its own forward).
+
+    A plain ``nn.Linear`` is one piece. Idefics v1's ``IdeficsDecoupledLinear`` is
+    ``F.linear(x, weight, bias)`` followed by its ``additional_fc`` (the added vocabulary:
+    2 rows in idefics-9b) when ``out_additional_features > 0``: two pieces.
+    """
+    if _plain_linear(head):
+        return [head]
+    extra = int(getattr(head, "out_additional_features", 0) or 0)
+    if not (isinstance(head, torch.nn.Linear) and head.weight.is_floating_point()):
+        return None
+    if extra == 0 and type(head).forward.__qualname__ == "IdeficsDecoupledLinear.forward":
+        return [head]
+    additional = getattr(head, "additional_fc", None)
+    if extra > 0 and _plain_linear(additional):
+        return [head, additional]
+    return None
+
+
+def head_logits(head: Any, hidden: torch.Tensor, chunk_bytes: int = LOGIT_CHUNK_BYTES
+                ) -> torch.Tensor:
+    """The output head's logits of ``hidden`` (N, H), in fp32 or wider. (N, V)
+
+    A linear head (tied or not, with or without a bias) is applied as
+    ``hidden.float() @ weight.float().T``, the weight converted ``chunk_bytes`` at a time;
+    any other head (a LoRA-wrapped or quantized ``lm_head``) runs its own forward and
+    its output is upcast.
+    """
+    pieces = _linear_pieces(head)
+    if pieces is None:
+        return head(hidden).float()
+    outs = []
+    for lin in pieces:
+        rows = max(1, chunk_bytes // (4 * lin.weight.shape[1]))
+        outs.append(_WideLinear.apply(hidden, lin.weight, lin.bias, rows))
+    return outs[0] if len(outs) == 1 else torch.cat(outs, -1)
+
+
+def shared_prefix_length(enc: EncodedStates, b: int) -> int:
+    """Tokens of state ``b``'s shared prefix in the packed row: the actions' longest
+    common token prefix, but never past the first action token (its logit comes from the
+    last prefix token)."""
+    # commonprefix compares any sequences element-wise (not only paths).
+    lcp = min(len(os.path.commonprefix(enc.seqs[b])), min(enc.act_start[b]))
+    if lcp <= enc.value_pos[b]:
+        raise VlmAgentError("the action prompts of a state diverge inside the state prompt")
+    return lcp
+
+
 class ActionScorer:
     """Scores action prompts with a (possibly LoRA-wrapped) Hugging Face model."""
 
@@ -211,6 +318,23 @@ class ActionScorer:
         self.mode = mode
         self.action_norm = action_norm
         self.value_input = value_input
+        if mode == "prefix":
+            self._check_prefix_attention()
+
+    def _check_prefix_attention(self) -> None:
+        """Refuse the packed prefix path on an attention kernel that cannot take its 4D
+        tree mask: FlashAttention (``attn_implementation="flash_attention_2"``, or 3)
+        takes only a 2D padding mask, so the actions' continuations would see each other
+        and the scores would be silently wrong. The text model's setting is what counts
+        (the vision tower gets no mask from us); transformers copies a top-level
+        ``attn_implementation`` onto the sub-configs."""
+        impl = getattr(self._text_config(), "_attn_implementation", None)
+        if isinstance(impl, str) and "flash" in impl:
+            raise VlmAgentError(
+                f"prefix scoring needs a 4D attention mask, which attn_implementation="
+                f"{impl!r} cannot take; use --scoring full, or load the model with "
+                "attn_implementation='sdpa'"
+            )
 
     # ----------------------------------------------------------------- model parts
     @property
@@ -422,10 +546,13 @@ class ActionScorer:
     def _token_logprobs(self, hidden: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
         """log P(target | hidden) for N rows: lm_head on only these rows. (N,)
 
-        The log-softmax runs in float64: in fp32 its rounding alone makes the two paths
+        The logits are computed in fp32 (at least) from the model-dtype hidden states and
+        weights (:func:`head_logits`): in bf16, ``lm_head`` in the model dtype rounds each
+        logit to bf16 (spacing 0.06-0.125 at |logit| 8-32) before the log-softmax. The
+        log-softmax runs in float64: in fp32 its rounding alone makes the two paths
         differ by ~1e-5 on a 10-token action; the rows are few, so it costs little.
         """
-        logits = self._lm_head()(hidden).double()  # (N, V)
+        logits = head_logits(self._lm_head(), hidden).double()  # (N, V)
         return logits.log_softmax(-1).gather(-1, targets[:, None]).squeeze(-1)
 
     # ----------------------------------------------------------------- scoring
@@ -476,17 +603,10 @@ class ActionScorer:
         return self._model_images({k: v[b:b + 1] for k, v in enc.image_inputs.items()})
 
     def _score_prefix(self, enc: EncodedStates) -> ScoreOutput:
+        self._check_prefix_attention()  # also when ``mode`` was switched after __init__
         dev = self._device
         b_count, a_count = enc.batch_size, enc.num_actions
-        # Shared prefix per state: the actions' longest common token prefix, but never
-        # past the first action token (its logit comes from the last prefix token).
-        plen = []
-        for b in range(b_count):
-            # commonprefix compares any sequences element-wise (not only paths).
-            lcp = min(len(os.path.commonprefix(enc.seqs[b])), min(enc.act_start[b]))
-            if lcp <= enc.value_pos[b]:
-                raise VlmAgentError("the action prompts of a state diverge inside the state prompt")
-            plen.append(lcp)
+        plen = [shared_prefix_length(enc, b) for b in range(b_count)]
 
         # One row per state: [prefix | continuation of action 0 | ... of action A-1 | pad].
         # ``segment`` is -2 on the prefix, the action's index on its continuation, -1 on
@@ -518,27 +638,28 @@ class ActionScorer:
                     tgt_src.append(o + k - 1 if k > 0 else p - 1)
                     tgt_row.append(b * a_count + a)
                 o += n
-        query, key = segment[:, :, None], segment[:, None, :]
-        causal = torch.ones(lmax, lmax, dtype=torch.bool).tril()
+        # The (B, L, L) mask is built where the model runs: only the (B, L) rows cross
+        # from the host, not B * L^2 mask entries per call.
+        ids_d, seg_d = ids.to(dev), segment.to(dev)
+        query, key = seg_d[:, :, None], seg_d[:, None, :]
+        causal = torch.ones(lmax, lmax, dtype=torch.bool, device=dev).tril()
         sees_prefix = (key == -2) & (query != -1)
         same_action = (key == query) & (query >= 0)
         allowed = causal & (sees_prefix | same_action)  # (B, L, L)
         if self.family.bidirectional_image and enc.image_inputs is not None:
-            allowed |= self._same_image(ids)
-        allowed |= torch.eye(lmax, dtype=torch.bool)  # padding attends to itself (no NaN)
-        mask = self._layer_masks(allowed, pos)
+            allowed |= self._same_image(ids_d)
+        allowed |= torch.eye(lmax, dtype=torch.bool, device=dev)  # padding sees itself (no NaN)
+        mask = self._layer_masks(allowed, pos.to(dev))
 
         extra = self._prefix_extras(enc, rows, plen, lmax)
         rope_pos = pos
         if self.family.mrope and enc.image_inputs is not None:
             rope_pos = self._mrope_positions(ids, pos, segment, plen, enc.image_inputs)
-        hidden = self._run(ids.to(dev), mask, rope_pos.to(dev), extra).last_hidden_state
+        hidden = self._run(ids_d, mask, rope_pos.to(dev), extra).last_hidden_state
         value_h = self._value_features(hidden, enc.value_pos)  # (B, H) or (B, 2H)
-        tb = torch.tensor(tgt_b, device=dev)
-        lp = self._token_logprobs(hidden[tb, torch.tensor(tgt_src, device=dev)],
-                                  ids.to(dev)[tb, torch.tensor(tgt_p, device=dev)])  # (N,)
-        sums = torch.zeros(b_count * a_count, device=dev, dtype=lp.dtype).index_add(
-            0, torch.tensor(tgt_row, device=dev), lp)
+        tb, tsrc, tp, trow = torch.tensor([tgt_b, tgt_src, tgt_p, tgt_row], device=dev)  # 1 copy
+        lp = self._token_logprobs(hidden[tb, tsrc], ids_d[tb, tp])  # (N,)
+        sums = torch.zeros(b_count * a_count, device=dev, dtype=lp.dtype).index_add(0, trow, lp)
         return self._finish(sums.view(b_count, a_count), enc, value_h)
 
     def _same_image(self, ids: torch.Tensor) -> torch.Tensor:
@@ -557,8 +678,8 @@ class ActionScorer:
         dtype, dev = self._dtype, self._device
 
         def additive(ok: torch.Tensor) -> torch.Tensor:
-            return torch.zeros(ok.shape, dtype=dtype).masked_fill(
-                ~ok, torch.finfo(dtype).min)[:, None].to(dev)  # (B, 1, L, L)
+            return torch.zeros(ok.shape, dtype=dtype, device=dev).masked_fill(
+                ~ok.to(dev), torch.finfo(dtype).min)[:, None]  # (B, 1, L, L)
 
         text_cfg = self._text_config()
         types = set(getattr(text_cfg, "layer_types", None) or ())
