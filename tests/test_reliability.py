@@ -305,3 +305,35 @@ def test_a_full_disk_is_one_line_and_keeps_the_last_good_checkpoint(tmp_path):
     with contextlib.suppress(VlmAgentError):  # no checkpoint at all is also consistent
         ckpt = latest_checkpoint(run)
         rebuild_agent(ckpt)
+
+
+def test_another_process_holding_the_folder_blocks_a_writer_until_it_exits(tmp_path):
+    """Two real processes: while one holds the run folder, a second writer is refused
+    with the holder's pid; once the holder is killed (-9: no clean-up runs) the folder
+    is free again, with no stale lock to remove."""
+    import subprocess
+    import sys
+    import time
+
+    run = tmp_path / "run"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from vlmagent.ppo.runio import RunLock; "
+         "lock = RunLock(sys.argv[1]).acquire(); print('held', flush=True); time.sleep(600)",
+         str(run)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        res = cli("train", "--env", EMPTY, *CNN_FAST, "--total-steps", "32", "--out", run)
+        one_line_error(res, rf"in use by a running training \(pid {holder.pid}\)")
+    finally:
+        holder.kill()
+        holder.wait()
+    time.sleep(0.1)
+    res = cli("train", "--env", EMPTY, *CNN_FAST, "--total-steps", "32", "--out", run)
+    assert res.exit_code == 0, res.output
+
+
+def test_a_file_given_as_a_run_or_checkpoint_folder_is_named_as_such(tmp_path):
+    path = tmp_path / "file"
+    path.write_text("x")
+    one_line_error(cli("eval", "--checkpoint", path), "is a file, not a run or checkpoint")
+    one_line_error(cli("train", "--resume", path), "is a file, not a run or checkpoint")

@@ -273,6 +273,8 @@ def latest_checkpoint(run_dir: Path) -> Checkpoint:
     run_dir = Path(run_dir)
     if (run_dir / INFO_FILE).is_file():
         return load_checkpoint(run_dir)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise VlmAgentError(f"{run_dir} is a file, not a run or checkpoint folder")
     if not run_dir.is_dir():
         raise VlmAgentError(f"run directory {run_dir} does not exist")
     candidates = [*step_checkpoints(run_dir)]
