@@ -83,6 +83,26 @@ def test_eval_rebuilds_the_trained_agent(vlm_run, tmp_path) -> None:
     assert json.loads((tmp_path / "ev" / "result.json").read_text()) == row
 
 
+def test_config_json_holds_each_setting_once(vlm_run, tmp_path) -> None:
+    import shutil
+
+    out, _ = vlm_run
+    config = json.loads((out / "config.json").read_text())
+    agent = config["agent"]
+    assert agent["config"]["lora_r"] == 4 and agent["config"]["detach_value"] is True
+    assert not set(agent) & set(agent["config"]) - {"model"}
+    assert agent["model"] == str(Path(agent["config"]["model"]).resolve())
+    # A checkpoint written when the description repeated its config keys still loads.
+    old = tmp_path / "old"
+    shutil.copytree(out / "final", old)
+    info = json.loads((old / "vlmagent.json").read_text())
+    info["agent"] = {**info["agent"]["config"], **info["agent"]}
+    (old / "vlmagent.json").write_text(json.dumps(info))
+    res = invoke("eval", "--checkpoint", old, "--episodes", "1", "--json", "--out", tmp_path / "e")
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.output.strip().splitlines()[-1])["model"] == agent["model"]
+
+
 def test_eval_gif(vlm_run, tmp_path) -> None:
     out, _ = vlm_run
     gif = tmp_path / "episode.gif"

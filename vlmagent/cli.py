@@ -1,13 +1,16 @@
 """The `vlmagent` command line: describe, zeroshot, train, eval, compare.
 
-Thin by design: each command parses options, calls the library, and prints. Heavy
-imports (torch, transformers, peft) happen inside the commands, so ``vlmagent --help``
-and ``vlmagent describe`` start fast. Errors a user can cause are raised as
+Thin by design: each command parses options, calls the library (:mod:`vlmagent.runs`,
+:mod:`vlmagent.grid`, ...) and prints. The options of the settings (PPO, VLM, CNN, env)
+are generated from their config dataclasses (:mod:`vlmagent.settings`). Heavy imports
+(torch, transformers, peft) happen inside the commands, so ``vlmagent --help`` and
+``vlmagent describe`` start fast. Errors a user can cause are raised as
 :class:`~vlmagent.errors.VlmAgentError` and printed as one line with exit code 2.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import os
@@ -18,8 +21,11 @@ from typing import Annotated, Any, TypeVar
 
 import typer
 
-from vlmagent.agents.config import VLMConfig
+from vlmagent.agents.config import CNNConfig, VLMConfig
+from vlmagent.envs.config import EnvConfig
 from vlmagent.errors import VlmAgentError
+from vlmagent.ppo.config import PPOConfig
+from vlmagent.settings import OptionGroup, with_options
 
 app = typer.Typer(
     name="vlmagent",
@@ -87,7 +93,14 @@ def root(
         os.environ["VLMAGENT_DEBUG"] = "1"
 
 
-# ------------------------------------------------------------------ shared options
+# ------------------------------------------------------------------ options
+# Generated from the config dataclasses; each command receives the settings the user gave.
+ENV_OPTIONS = OptionGroup("env_opts", EnvConfig, panel="Environment")
+VLM_OPTIONS = OptionGroup("vlm", VLMConfig, panel="VLM policy")
+PPO_OPTIONS = OptionGroup("ppo", PPOConfig, panel="PPO (default: the preset's value)",
+                          show_default=False)
+CNN_OPTIONS = OptionGroup("cnn", CNNConfig, panel="CNN policy", prefix="cnn")
+
 EnvOpt = Annotated[
     str,
     typer.Option(
@@ -99,108 +112,6 @@ EnvOpt = Annotated[
 SeedOpt = Annotated[int, typer.Option("--seed", "-s", help="Random seed.")]
 JsonOpt = Annotated[
     bool, typer.Option("--json", help="Print machine-readable JSON instead of tables.")
-]
-ImageSizeOpt = Annotated[
-    int, typer.Option("--image-size", help="Side of the square RGB observation, in pixels.")
-]
-FovOpt = Annotated[
-    int,
-    typer.Option(
-        "--fov", help="FrozenLake: describe traps and walls within this Manhattan distance."
-    ),
-]
-ActionsOpt = Annotated[
-    str,
-    typer.Option(
-        "--actions", help="MiniGrid action set: 'macro' (the paper's five) or 'native' (seven)."
-    ),
-]
-
-
-def env_options(image_size: int, fov: int, actions: str) -> dict[str, Any]:
-    return {"image_size": image_size, "fov": fov, "actions": actions}
-
-
-# VLM policy options (zeroshot and train); the fields of vlmagent.agents.config.VLMConfig.
-# Unset options (None) keep the config's default, which the help shows.
-_VLM_DEFAULTS = VLMConfig()
-
-
-def _vd(name: str) -> str:
-    return f" (default {getattr(_VLM_DEFAULTS, name)})"
-
-
-ModelOpt = Annotated[
-    str | None,
-    typer.Option("--model", "-m", help="Hugging Face hub id or local model directory."),
-]
-ScoringOpt = Annotated[
-    str,
-    typer.Option(
-        "--scoring",
-        help="'prefix': shared prefix, one packed forward per state (fast); "
-        "'full': one forward per action (reference).",
-    ),
-]
-ActionNormOpt = Annotated[
-    str,
-    typer.Option(
-        "--action-norm",
-        help="Action log-likelihood: 'sum' of its token log-probs (Eq. 1), or divided by its "
-        "'token' or 'word' count.",
-    ),
-]
-DtypeOpt = Annotated[
-    str, typer.Option("--dtype", help="auto (bf16 on CUDA, fp32 on CPU), bf16, fp32.")
-]
-DeviceOpt = Annotated[str, typer.Option("--device", help="auto, cpu or cuda.")]
-QuantizeOpt = Annotated[
-    str,
-    typer.Option("--quantize", help="auto (4bit on CUDA, none on CPU), 4bit (NF4), 8bit, none."),
-]
-LoraROpt = Annotated[int | None, typer.Option("--lora-r", help="LoRA rank." + _vd("lora_r"))]
-LoraAlphaOpt = Annotated[
-    float | None, typer.Option("--lora-alpha", help="LoRA alpha." + _vd("lora_alpha"))
-]
-LoraDropoutOpt = Annotated[
-    float | None, typer.Option("--lora-dropout", help="LoRA dropout." + _vd("lora_dropout"))
-]
-LoraTargetsOpt = Annotated[
-    str | None,
-    typer.Option(
-        "--lora-targets",
-        help="Comma-separated module names, a regex, or 'language' (the language model only)."
-        + _vd("lora_targets"),
-    ),
-]
-ValueInputOpt = Annotated[
-    str | None,
-    typer.Option(
-        "--value-input",
-        help="What the value head reads: 'last' (the state prompt's last token), 'mean' (mean "
-        "over the state prompt's tokens) or 'last+mean'." + _vd("value_input"),
-    ),
-]
-DetachValueOpt = Annotated[
-    bool | None,
-    typer.Option(
-        "--detach-value/--no-detach-value",
-        help="Keep the value loss out of the LoRA adapters (only the policy loss trains "
-        "them)." + _vd("detach_value"),
-    ),
-]
-NoImageOpt = Annotated[bool, typer.Option("--no-image", help="Ablation: leave the image out.")]
-NoTextOpt = Annotated[bool, typer.Option("--no-text", help="Ablation: leave the description out.")]
-StateTemplateOpt = Annotated[
-    str | None,
-    typer.Option("--state-template", help="State prompt with one {} for the description."),
-]
-ActionTemplateOpt = Annotated[
-    str | None,
-    typer.Option("--action-template", help="Action prompt with one {} for the action's text."),
-]
-TrustRemoteCodeOpt = Annotated[
-    bool, typer.Option("--trust-remote-code", help="Allow the model repo's own Python code.")
 ]
 DryRunOpt = Annotated[
     bool,
@@ -223,48 +134,12 @@ HtmlOpt = Annotated[
 ]
 
 
-def vlm_options(
-    model: str | None,
-    scoring: str,
-    action_norm: str,
-    dtype: str,
-    device: str,
-    quantize: str,
-    lora_r: int,
-    lora_alpha: float,
-    lora_dropout: float,
-    lora_targets: str,
-    no_image: bool,
-    no_text: bool,
-    state_template: str | None,
-    action_template: str | None,
-    trust_remote_code: bool,
-    value_input: str | None = None,
-    detach_value: bool | None = None,
-) -> dict[str, Any]:
-    """CLI values -> VLMConfig fields (None means: keep the config's default)."""
-    opts: dict[str, Any] = {
-        "model": model,
-        "scoring": scoring,
-        "action_norm": action_norm,
-        "dtype": dtype,
-        "device": device,
-        "quantize": quantize,
-        "lora_r": lora_r,
-        "lora_alpha": lora_alpha,
-        "lora_dropout": lora_dropout,
-        "lora_targets": lora_targets,
-        "use_image": not no_image,
-        "use_text": not no_text,
-        "state_template": state_template,
-        "action_template": action_template,
-        "trust_remote_code": trust_remote_code,
-        "value_input": value_input,
-        "detach_value": detach_value,
-    }
-    return {k: v for k, v in opts.items() if v is not None}
+def env_options(given: dict[str, Any]) -> dict[str, Any]:
+    """The env options of a command: the given ones, the rest at their defaults."""
+    return EnvConfig.from_options(given).to_options()
 
 
+# ------------------------------------------------------------------ rendering
 def print_stats(console: Any, row: dict[str, Any], title: str) -> None:
     """The results table zeroshot and eval print."""
     from rich.table import Table
@@ -282,41 +157,35 @@ def print_stats(console: Any, row: dict[str, Any], title: str) -> None:
     console.print(table)
 
 
-def run_episodes(
-    agent: Any, env: str, episodes: int, seed: int, greedy: bool, env_opts: dict, quiet: bool,
-    record: int = 0,
-) -> Any:
-    """evaluate() with a rich progress bar (none with ``quiet``); ``record``: see evaluate()."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+def _progress_columns(*extra: Any) -> list[Any]:
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
 
-    from vlmagent.evaluate import evaluate
+    return [TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), *extra,
+            TimeElapsedColumn()]
 
-    with Progress(
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("mean return {task.fields[mean]}"),
-        TimeElapsedColumn(),
-        disable=quiet,
-        transient=True,
-    ) as progress:
-        task = progress.add_task(f"{env}", total=episodes, mean="-")
+
+@contextlib.contextmanager
+def _episode_progress(label: str, episodes: int, quiet: bool):
+    """A rich progress bar over evaluation episodes (none with ``quiet``); yields the
+    ``on_episode`` callback that feeds it."""
+    from rich.progress import Progress, TextColumn
+
+    columns = _progress_columns(TextColumn("mean return {task.fields[mean]}"))
+    with Progress(*columns, disable=quiet, transient=True) as progress:
+        task = progress.add_task(label, total=episodes, mean="-")
         total = [0.0]
 
         def on_episode(done: int, ret: float, length: int) -> None:
             total[0] += ret
             progress.update(task, completed=done, mean=f"{total[0] / done:.3f}")
 
-        return evaluate(
-            agent,
-            env,
-            episodes=episodes,
-            seed=seed,
-            greedy=greedy,
-            env_options=env_opts,
-            on_episode=on_episode,
-            record=record,
-        )
+        yield on_episode
+
+
+def _loading(console: Any, what: str, quiet: bool) -> Any:
+    """A spinner while a model or checkpoint loads (nothing with ``quiet``)."""
+    return contextlib.nullcontext() if quiet else console.status(f"loading {what}...",
+                                                                 spinner="dots")
 
 
 def _check_html(html: Path | None) -> None:
@@ -326,21 +195,27 @@ def _check_html(html: Path | None) -> None:
         check_html_path(html)
 
 
-def _write_html(html: Path | None, stats: Any, policy: Any, title: str,
-                row: dict[str, Any]) -> int | None:
-    """The episode page of ``stats.records`` (when ``--html`` was given); its size in bytes."""
-    if html is None:
-        return None
-    from vlmagent.viewer import result_meta, write_episode_report
-
-    size = write_episode_report(html, stats.records, policy, title=title, meta=result_meta(row))
-    row["html"] = str(html)
-    return size
-
-
 def _say_html(console: Any, html: Path | None, size: int | None) -> None:
     if html is not None and size is not None:
         console.print(f"html: {html} ({size / 1e6:.2f} MB)", highlight=False)
+
+
+def _print_report(report: dict[str, Any]) -> None:
+    from rich.table import Table
+
+    table = Table(title="dry run", show_header=False, title_justify="left")
+    for k, v in report.items():
+        table.add_row(k, f"{v:,}" if isinstance(v, int) else str(v))
+    _console().print(table)
+
+
+def _print_result(console: Any, ev: Any, title: str, html: Path | None) -> None:
+    """The end of zeroshot and eval: the table and where the files went."""
+    print_stats(console, ev.row, title)
+    console.print(f"results: {ev.result_path}", highlight=False)
+    if ev.row.get("gif"):
+        console.print(f"gif: {ev.row['gif']}", highlight=False)
+    _say_html(console, html, ev.html_bytes)
 
 
 # ------------------------------------------------------------------ describe
@@ -353,7 +228,9 @@ def _say_html(console: Any, html: Path | None, size: int | None) -> None:
     )
 )
 @user_errors
+@with_options(ENV_OPTIONS)
 def describe(
+    env_opts: dict[str, Any],
     env: EnvOpt = "frozenlake",
     seed: SeedOpt = 0,
     steps: Annotated[
@@ -367,24 +244,17 @@ def describe(
         typer.Option("--out", help="Folder for --render PNGs (default: runs/describe/ENV-seedS)."),
     ] = None,
     json_: JsonOpt = False,
-    image_size: ImageSizeOpt = 224,
-    fov: FovOpt = 1,
-    actions: ActionsOpt = "macro",
 ) -> None:
     """Show what the agent sees: the English description (and image) of each state."""
     from vlmagent.describe_cmd import describe_steps
+    from vlmagent.runs import default_run_dir
 
     if steps < 0:
         raise VlmAgentError(f"--steps must be >= 0, not {steps}")
     if render and out is None:
-        out = Path("runs") / "describe" / f"{env.replace('/', '_')}-seed{seed}"
-    records = describe_steps(
-        env,
-        seed=seed,
-        steps=steps,
-        out=out if render else None,
-        **env_options(image_size, fov, actions),
-    )
+        out = default_run_dir("describe", env, seed=seed)
+    records = describe_steps(env, seed=seed, steps=steps, out=out if render else None,
+                             **env_options(env_opts))
     if json_:
         for rec in records:
             typer.echo(json.dumps(rec))
@@ -432,12 +302,14 @@ def _print_step(console: Any, rec: dict[str, Any]) -> None:
     )
 )
 @user_errors
+@with_options(VLM_OPTIONS, ENV_OPTIONS)
 def zeroshot(
+    vlm: dict[str, Any],
+    env_opts: dict[str, Any],
     env: EnvOpt = "fetch",
     agent: Annotated[
         str, typer.Option("--agent", help="vlm (the untrained model) or random.")
     ] = "vlm",
-    model: ModelOpt = None,
     episodes: EpisodesOpt = 20,
     seed: SeedOpt = 0,
     greedy: GreedyOpt = False,
@@ -447,25 +319,6 @@ def zeroshot(
         typer.Option("--out", help="Result folder (default: runs/zeroshot/ENV-AGENT-seedS)."),
     ] = None,
     dry_run: DryRunOpt = False,
-    scoring: ScoringOpt = "prefix",
-    action_norm: ActionNormOpt = "sum",
-    dtype: DtypeOpt = "auto",
-    device: DeviceOpt = "auto",
-    quantize: QuantizeOpt = "auto",
-    lora_r: LoraROpt = None,
-    lora_alpha: LoraAlphaOpt = None,
-    lora_dropout: LoraDropoutOpt = None,
-    lora_targets: LoraTargetsOpt = None,
-    value_input: ValueInputOpt = None,
-    detach_value: DetachValueOpt = None,
-    no_image: NoImageOpt = False,
-    no_text: NoTextOpt = False,
-    state_template: StateTemplateOpt = None,
-    action_template: ActionTemplateOpt = None,
-    trust_remote_code: TrustRemoteCodeOpt = False,
-    image_size: ImageSizeOpt = 224,
-    fov: FovOpt = 1,
-    actions: ActionsOpt = "macro",
     html: HtmlOpt = None,
 ) -> None:
     """Evaluate the untrained VLM (no PPO) or the random agent on fixed evaluation seeds."""
@@ -477,69 +330,33 @@ def zeroshot(
     if agent not in ("vlm", "random"):
         raise VlmAgentError(f"--agent must be 'vlm' or 'random' for zeroshot, not {agent!r}")
     _, env = resolve(env)
-    env_opts = env_options(image_size, fov, actions)
-    opts = {}
-    if agent == "vlm":
-        opts = vlm_options(
-            model,
-            scoring,
-            action_norm,
-            dtype,
-            device,
-            quantize,
-            lora_r,
-            lora_alpha,
-            lora_dropout,
-            lora_targets,
-            no_image,
-            no_text,
-            state_template,
-            action_template,
-            trust_remote_code,
-            value_input,
-            detach_value,
-        )
+    env_opts = env_options(env_opts)
+    opts = vlm if agent == "vlm" else {}
     if dry_run:
         if agent != "vlm":
             raise VlmAgentError("--dry-run describes a VLM; use it with --agent vlm")
         _dry_run(env, env_opts, opts, json_)
         return
+    from vlmagent import runs
     from vlmagent.agents import make_agent
 
     console = _console()
-    with (
-        console.status("loading model...", spinner="dots")
-        if agent == "vlm" and not json_
-        else _nullcontext()
-    ):
+    with _loading(console, "model", json_ or agent != "vlm"):
         policy = make_agent(agent, env=env, env_options=env_opts, **opts)
-    stats = run_episodes(policy, env, episodes, seed, greedy, env_opts, quiet=json_,
-                         record=episodes if html else 0)
-    from vlmagent import runs
-
-    model_id = runs.agent_model(policy)
-    row = runs.result_row("zeroshot", env, agent, model_id, seed, greedy, stats)
-    size = _write_html(html, stats, policy, f"{env}: {agent} zero-shot", row)
-    out = out or Path("runs") / "zeroshot" / f"{env.replace('/', '_')}-{agent}-seed{seed}"
-    from vlmagent.fileio import write_json_atomic
-
-    write_json_atomic(out / "result.json", row)
+    out = out or runs.default_run_dir("zeroshot", env, agent, seed)
+    with _episode_progress(env, episodes, quiet=json_) as on_episode:
+        ev = runs.evaluate_to_result(
+            policy, env, out, kind="zeroshot", episodes=episodes, seed=seed, greedy=greedy,
+            env_options=env_opts, on_episode=on_episode, html=html,
+            html_title=f"{env}: {agent} zero-shot",
+        )
     if json_:
-        typer.echo(json.dumps(row))
+        typer.echo(json.dumps(ev.row))
         return
-    print_stats(console, row, f"{env}: {agent} zero-shot ({model_id or 'uniform'})")
-    console.print(f"results: {out / 'result.json'}", highlight=False)
-    _say_html(console, html, size)
-
-
-def _nullcontext():
-    import contextlib
-
-    return contextlib.nullcontext()
+    _print_result(console, ev, f"{env}: {agent} zero-shot ({ev.row['model'] or 'uniform'})", html)
 
 
 def _dry_run(env: str, env_opts: dict[str, Any], opts: dict[str, Any], json_: bool) -> None:
-    from vlmagent.agents.vlm import VLMConfig
     from vlmagent.envs import action_names
     from vlmagent.models import dry_run_report
 
@@ -551,10 +368,6 @@ def _dry_run(env: str, env_opts: dict[str, Any], opts: dict[str, Any], json_: bo
 
 
 # ------------------------------------------------------------------ train
-def _opt(help_: str, *names: str) -> Any:
-    return typer.Option(*names, help=help_, rich_help_panel="PPO (default: the preset's value)")
-
-
 @app.command(
     epilog=(
         "Examples:\n\n"
@@ -566,17 +379,17 @@ def _opt(help_: str, *names: str) -> Any:
     )
 )
 @user_errors
+@with_options(PPO_OPTIONS, VLM_OPTIONS, CNN_OPTIONS, ENV_OPTIONS)
 def train(
+    ppo: dict[str, Any],
+    vlm: dict[str, Any],
+    cnn: dict[str, Any],
+    env_opts: dict[str, Any],
     env: EnvOpt = "fetch",
     agent: Annotated[str, typer.Option("--agent", help="vlm (LoRA + value head) or cnn.")] = "vlm",
-    model: ModelOpt = None,
     preset: Annotated[
         str, typer.Option("--preset", help="PPO settings: 'default' (CPU-sized) or 'paper'.")
     ] = "default",
-    total_steps: Annotated[int | None, _opt("Env steps to train for.", "--total-steps")] = None,
-    seed: Annotated[
-        int | None, _opt("Seed of weights, env resets and sampling.", "--seed", "-s")
-    ] = None,
     out: Annotated[
         Path | None, typer.Option("--out", help="Run folder (default: runs/train/ENV-AGENT-seedS).")
     ] = None,
@@ -588,97 +401,6 @@ def train(
     tensorboard: Annotated[
         bool, typer.Option("--tensorboard", help="Also write TensorBoard events.")
     ] = False,
-    num_envs: Annotated[int | None, _opt("Parallel envs per process.", "--num-envs")] = None,
-    num_steps: Annotated[int | None, _opt("Steps per env per rollout.", "--num-steps")] = None,
-    gamma: Annotated[float | None, _opt("Discount factor.", "--gamma")] = None,
-    gae_lambda: Annotated[float | None, _opt("GAE lambda.", "--gae-lambda")] = None,
-    bootstrap_truncation: Annotated[
-        bool | None,
-        _opt("Bootstrap time-limit truncations from the final observation's value (SB3) "
-             "instead of ending the return (a timeout fails these tasks).",
-             "--bootstrap-truncation/--no-bootstrap-truncation"),
-    ] = None,
-    clip_coef: Annotated[
-        float | None, _opt("Surrogate and value clipping range.", "--clip-coef")
-    ] = None,
-    clip_vloss: Annotated[
-        bool | None, _opt("Clip the value loss.", "--clip-vloss/--no-clip-vloss")
-    ] = None,
-    update_epochs: Annotated[
-        int | None, _opt("Passes over each rollout.", "--update-epochs")
-    ] = None,
-    num_minibatches: Annotated[
-        int | None, _opt("Minibatches per epoch.", "--num-minibatches")
-    ] = None,
-    grad_accum: Annotated[
-        int | None, _opt("Minibatches averaged into one optimizer step.", "--grad-accum")
-    ] = None,
-    ent_coef: Annotated[float | None, _opt("Entropy bonus weight.", "--ent-coef")] = None,
-    vf_coef: Annotated[float | None, _opt("Value loss weight.", "--vf-coef")] = None,
-    max_grad_norm: Annotated[float | None, _opt("Gradient norm clip.", "--max-grad-norm")] = None,
-    clip_per_group: Annotated[
-        bool | None,
-        _opt("Clip the policy's and the value head's gradient norms separately.",
-             "--clip-per-group/--no-clip-per-group"),
-    ] = None,
-    adam_eps: Annotated[float | None, _opt("Adam epsilon.", "--adam-eps")] = None,
-    target_kl: Annotated[
-        float | None, _opt("Stop an update's epochs above this KL.", "--target-kl")
-    ] = None,
-    lr: Annotated[
-        float | None, _opt("Learning rate of LoRA (VLM) / trunk+actor (CNN).", "--lr")
-    ] = None,
-    value_lr: Annotated[
-        float | None, _opt("Learning rate of the value head / critic.", "--value-lr")
-    ] = None,
-    anneal_lr: Annotated[
-        bool | None, _opt("Decay learning rates to 0.", "--anneal-lr/--no-anneal-lr")
-    ] = None,
-    norm_adv: Annotated[
-        bool | None, _opt("Normalize advantages per minibatch.", "--norm-adv/--no-norm-adv")
-    ] = None,
-    norm_adv_scope: Annotated[
-        str | None,
-        _opt("Normalize advantages per 'minibatch' or once over the 'batch'.",
-             "--norm-adv-scope"),
-    ] = None,
-    eval_every: Annotated[
-        int | None, _opt("Evaluate on held-out seeds every N steps (0: never).", "--eval-every")
-    ] = None,
-    eval_episodes: Annotated[
-        int | None, _opt("Episodes per periodic evaluation.", "--eval-episodes")
-    ] = None,
-    final_eval_episodes: Annotated[
-        int | None,
-        _opt("Held-out episodes comparing the final policy with the starting one (0: skip).",
-             "--final-eval-episodes"),
-    ] = None,
-    checkpoint_every: Annotated[
-        int | None,
-        _opt("Save checkpoints/step-N/ every N steps (0: final only).", "--checkpoint-every"),
-    ] = None,
-    cnn_image_size: Annotated[
-        int, typer.Option("--cnn-image-size", help="CNN: input image side.")
-    ] = 64,
-    scoring: ScoringOpt = "prefix",
-    action_norm: ActionNormOpt = "sum",
-    dtype: DtypeOpt = "auto",
-    device: DeviceOpt = "auto",
-    quantize: QuantizeOpt = "auto",
-    lora_r: LoraROpt = None,
-    lora_alpha: LoraAlphaOpt = None,
-    lora_dropout: LoraDropoutOpt = None,
-    lora_targets: LoraTargetsOpt = None,
-    value_input: ValueInputOpt = None,
-    detach_value: DetachValueOpt = None,
-    no_image: NoImageOpt = False,
-    no_text: NoTextOpt = False,
-    state_template: StateTemplateOpt = None,
-    action_template: ActionTemplateOpt = None,
-    trust_remote_code: TrustRemoteCodeOpt = False,
-    image_size: ImageSizeOpt = 224,
-    fov: FovOpt = 1,
-    actions: ActionsOpt = "macro",
     html: Annotated[
         Path | None,
         typer.Option(
@@ -693,18 +415,10 @@ def train(
 
     _check_html(html)
     if resume is not None:
-        result = (
-            runs.continue_training(
-                resume, total_steps=total_steps, on_update=None, tensorboard=tensorboard,
-                html=html,
-            )
-            if json_
-            else _with_progress(
-                lambda cb: runs.continue_training(
-                    resume, total_steps=total_steps, on_update=cb, tensorboard=tensorboard,
-                    html=html,
-                )
-            )
+        result = _run_training(
+            lambda cb: runs.continue_training(resume, total_steps=ppo.get("total_steps"),
+                                              on_update=cb, tensorboard=tensorboard, html=html),
+            json_,
         )
         _finish_training(result, json_)
         return
@@ -713,115 +427,41 @@ def train(
     from vlmagent.envs import resolve
 
     _, env = resolve(env)
-    env_opts = env_options(image_size, fov, actions)
-    overrides = dict(
-        total_steps=total_steps,
-        seed=seed,
-        num_envs=num_envs,
-        num_steps=num_steps,
-        gamma=gamma,
-        gae_lambda=gae_lambda,
-        bootstrap_truncation=bootstrap_truncation,
-        clip_coef=clip_coef,
-        clip_vloss=clip_vloss,
-        update_epochs=update_epochs,
-        num_minibatches=num_minibatches,
-        grad_accum=grad_accum,
-        ent_coef=ent_coef,
-        vf_coef=vf_coef,
-        max_grad_norm=max_grad_norm,
-        clip_per_group=clip_per_group,
-        adam_eps=adam_eps,
-        target_kl=target_kl,
-        lr=lr,
-        value_lr=value_lr,
-        anneal_lr=anneal_lr,
-        norm_adv=norm_adv,
-        norm_adv_scope=norm_adv_scope,
-        eval_every=eval_every,
-        eval_episodes=eval_episodes,
-        final_eval_episodes=final_eval_episodes,
-        checkpoint_every=checkpoint_every,
-    )
-    config = runs.ppo_config(agent, preset, overrides)
+    env_opts = env_options(env_opts)
+    config = runs.ppo_config(agent, preset, ppo)
     if html is not None and config.final_eval_episodes < 1 and not dry_run:
         raise VlmAgentError("--html shows the closing held-out evaluation: it needs "
                             "--final-eval-episodes of at least 1")
-    if agent == "vlm":
-        opts = vlm_options(
-            model,
-            scoring,
-            action_norm,
-            dtype,
-            device,
-            quantize,
-            lora_r,
-            lora_alpha,
-            lora_dropout,
-            lora_targets,
-            no_image,
-            no_text,
-            state_template,
-            action_template,
-            trust_remote_code,
-            value_input,
-            detach_value,
-        )
-        opts = runs.agent_options(agent, preset, opts)
-    else:
-        opts = {"image_size": cnn_image_size}
+    opts = runs.agent_options(agent, preset, vlm) if agent == "vlm" else cnn
     if dry_run:
         if agent == "vlm":
             _dry_run(env, env_opts, opts, json_)
         else:
-            policy = runs.build_agent(agent, env, env_opts, opts, config.seed)
-            n = sum(p.numel() for p in policy.parameters())
-            report = {
-                "family": "cnn",
-                "total_params": n,
-                "trainable_params": n,
-                "lora_params": 0,
-                "value_head_params": policy.critic.weight.numel() + 1,
-                "weight_bytes": 4 * n,
-            }
+            report = runs.cnn_dry_run_report(env, env_opts, opts, config.seed)
             typer.echo(json.dumps(report)) if json_ else _print_report(report)
         return
-    out = out or runs.fresh_run_dir(
-        Path("runs") / "train", f"{env.replace('/', '_')}-{agent}-seed{config.seed}"
+    out = out or runs.default_run_dir("train", env, agent, config.seed)
+    result = _run_training(
+        lambda cb: runs.start_training(agent, env, config, out, env_options=env_opts,
+                                       agent_options=opts, on_update=cb,
+                                       tensorboard=tensorboard, html=html),
+        json_,
     )
-
-    def start(cb: Any) -> Any:
-        return runs.start_training(
-            agent,
-            env,
-            config,
-            out,
-            env_options=env_opts,
-            agent_options=opts,
-            on_update=cb,
-            tensorboard=tensorboard,
-            html=html,
-        )
-
-    result = start(None) if json_ else _with_progress(start)
     _finish_training(result, json_)
 
 
-def _with_progress(run: Callable[[Any], Any]) -> Any:
-    """Run ``run(on_update)`` under a rich progress bar fed by the trainer's updates.
-
-    The bar appears with the first update, so errors while loading print alone.
-    """
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+def _run_training(run: Callable[[Any], Any], json_: bool) -> Any:
+    """``run(on_update)``: with ``json_`` silently, else under a rich progress bar fed by
+    the trainer's updates. The bar appears with the first update, so errors while
+    loading print alone."""
+    if json_:
+        return run(None)
+    from rich.progress import Progress, TextColumn
 
     progress = Progress(
-        TextColumn("[bold]training"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn(
+        *_progress_columns(TextColumn(
             "{task.fields[sps]} steps/s  return {task.fields[ret]}  success {task.fields[succ]}"
-        ),
-        TimeElapsedColumn(),
+        )),
         console=_console(),
     )
     task: list[Any] = []
@@ -832,8 +472,8 @@ def _with_progress(run: Callable[[Any], Any]) -> Any:
     def on_update(m: dict[str, Any]) -> None:
         if not task:
             progress.start()
-            task.append(progress.add_task("train", total=m["total_steps"], sps="-", ret="-",
-                                          succ="-"))
+            task.append(progress.add_task("training", total=m["total_steps"], sps="-",
+                                          ret="-", succ="-"))
         progress.update(
             task[0],
             completed=m["global_step"],
@@ -850,8 +490,6 @@ def _with_progress(run: Callable[[Any], Any]) -> Any:
 
 
 def _finish_training(result: Any, json_: bool) -> None:
-    import os
-
     if int(os.environ.get("RANK", "0")) != 0:  # accelerate/torchrun: the main process reports
         raise typer.Exit(130 if result.interrupted else 0)
     if json_:
@@ -874,15 +512,6 @@ def _finish_training(result: Any, json_: bool) -> None:
             typer.echo(f"evaluate it with: vlmagent eval --checkpoint {result.checkpoint}")
     if result.interrupted:
         raise typer.Exit(130)
-
-
-def _print_report(report: dict[str, Any]) -> None:
-    from rich.table import Table
-
-    table = Table(title="dry run", show_header=False, title_justify="left")
-    for k, v in report.items():
-        table.add_row(k, f"{v:,}" if isinstance(v, int) else str(v))
-    _console().print(table)
 
 
 # ------------------------------------------------------------------ eval
@@ -927,41 +556,22 @@ def eval_(
         raise VlmAgentError(f"--episodes must be >= 1, not {episodes}")
     _check_html(html)
     console = _console()
-    with console.status("loading checkpoint...", spinner="dots") if not json_ else _nullcontext():
+    with _loading(console, "checkpoint", json_):
         policy, info = runs.load_for_eval(checkpoint)
     env, env_opts = info["env"], dict(info.get("env_options") or {})
-    stats = run_episodes(policy, env, episodes, seed, greedy, env_opts, quiet=json_,
-                         record=episodes if html else 0)
-    row = runs.result_row(
-        "eval",
-        env,
-        policy.kind,
-        runs.agent_model(policy),
-        seed,
-        greedy,
-        stats,
-        checkpoint=str(Path(checkpoint).resolve()),
-        global_step=info.get("global_step"),
-    )
-    if gif is not None:
-        from vlmagent.gif import record_gif
-
-        record_gif(policy, env, gif, seed=seed, greedy=greedy, env_options=env_opts)
-        row["gif"] = str(gif)
-    size = _write_html(html, stats, policy,
-                       f"{env}: {policy.kind} checkpoint at step {info.get('global_step')}", row)
-    out = out or Path("runs") / "eval" / f"{env.replace('/', '_')}-{policy.kind}-seed{seed}"
-    from vlmagent.fileio import write_json_atomic
-
-    write_json_atomic(out / "result.json", row)
+    title = f"{env}: {policy.kind} checkpoint at step {info.get('global_step')}"
+    out = out or runs.default_run_dir("eval", env, policy.kind, seed)
+    with _episode_progress(env, episodes, quiet=json_) as on_episode:
+        ev = runs.evaluate_to_result(
+            policy, env, out, kind="eval", episodes=episodes, seed=seed, greedy=greedy,
+            env_options=env_opts, on_episode=on_episode, gif=gif, html=html, html_title=title,
+            extra={"checkpoint": str(Path(checkpoint).resolve()),
+                   "global_step": info.get("global_step")},
+        )
     if json_:
-        typer.echo(json.dumps(row))
+        typer.echo(json.dumps(ev.row))
         return
-    print_stats(console, row, f"{env}: {policy.kind} checkpoint at step {info.get('global_step')}")
-    console.print(f"results: {out / 'result.json'}", highlight=False)
-    if gif is not None:
-        console.print(f"gif: {gif}", highlight=False)
-    _say_html(console, html, size)
+    _print_result(console, ev, title, html)
 
 
 # ------------------------------------------------------------------ compare
@@ -976,7 +586,9 @@ def eval_(
     )
 )
 @user_errors
+@with_options(ENV_OPTIONS)
 def compare(
+    env_opts: dict[str, Any],
     run_dirs: Annotated[
         list[Path] | None,
         typer.Argument(
@@ -994,7 +606,10 @@ def compare(
     total_steps: Annotated[
         int, typer.Option("--total-steps", help="Grid: env steps per PPO run.")
     ] = 4096,
-    model: ModelOpt = None,
+    model: Annotated[
+        str | None,
+        typer.Option("--model", "-m", help="Grid: the VLM (hub id or local model directory)."),
+    ] = None,
     episodes: Annotated[
         int, typer.Option("--episodes", help="Grid: episodes per zero-shot/random seed.")
     ] = 20,
@@ -1013,7 +628,6 @@ def compare(
         str, typer.Option("--source", help="Curves from 'metrics' (training) or 'eval' episodes.")
     ] = "metrics",
     json_: JsonOpt = False,
-    image_size: ImageSizeOpt = 224,
     html: Annotated[
         Path | None,
         typer.Option(
@@ -1025,27 +639,28 @@ def compare(
 ) -> None:
     """The paper's Figure 2: return vs env steps per env and agent, mean +- std over seeds."""
     from vlmagent import compare as cmp
+    from vlmagent import grid
+    from vlmagent.runs import RUNS_ROOT, default_run_dir
 
     _check_html(html)
     if env:
-        grid_dir = out or Path("runs") / "compare"
+        grid_dir = out or default_run_dir("compare")
         png = grid_dir / "compare.png"
-        _run_grid(
-            grid_dir,
-            env,
-            [a.strip() for a in agents.split(",") if a.strip()],
-            seeds,
-            total_steps,
-            model,
-            episodes,
-            {"image_size": image_size},
-            quiet=json_,
-        )
+        with _GridBars(quiet=json_) as bars:
+            done = grid.run_grid(
+                grid_dir, env, [a.strip() for a in agents.split(",") if a.strip()], seeds,
+                total_steps=total_steps, episodes=episodes, model=model,
+                env_options=env_options(env_opts), progress=bars,
+            )
+        if done.interrupted is not None:
+            typer.echo(f"{done.interrupted.message}\ngrid stopped; run the same command to "
+                       "continue")
+            raise typer.Exit(130)
         paths = [grid_dir] + list(run_dirs or [])
     else:
         if not run_dirs:
             raise VlmAgentError("give run folders to compare, or --env to run the grid")
-        png = out or Path("runs") / "compare.png"
+        png = out or RUNS_ROOT / "compare.png"
         paths = list(run_dirs)
     result = cmp.compare(paths, png, smooth=smooth, source=source)
     size = None
@@ -1070,62 +685,39 @@ def compare(
     _say_html(console, html, size)
 
 
-def _run_grid(
-    grid_dir: Path,
-    envs: list[str],
-    agents: list[str],
-    seeds: int,
-    total_steps: int,
-    model: str | None,
-    episodes: int,
-    env_opts: dict[str, Any],
-    quiet: bool,
-) -> None:
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+class _GridBars:
+    """Progress bars of :func:`vlmagent.grid.run_grid` (a :class:`~vlmagent.grid.GridProgress`):
+    one over the cells, one over the current cell's steps or episodes."""
 
-    from vlmagent import grid
+    def __init__(self, quiet: bool) -> None:
+        from rich.progress import Progress
 
-    cells = grid.plan(grid_dir, envs, agents, seeds)
-    todo = [c for c in cells if c.state() != "done"]
-    with Progress(
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        console=_console(),
-        disable=quiet,
-    ) as progress:
-        overall = progress.add_task(
-            f"grid ({len(cells) - len(todo)} of {len(cells)} done)",
-            total=len(cells),
-            completed=len(cells) - len(todo),
-        )
-        for cell in todo:
-            label = f"{cell.env} {cell.agent} seed {cell.seed}"
-            unit = total_steps if cell.trains else episodes
-            task = progress.add_task(label, total=unit)
+        self.progress = Progress(*_progress_columns(), console=_console(), disable=quiet)
+        self.overall: Any = None
+        self.task: Any = None
 
-            def on_update(m: dict[str, Any], task: Any = task) -> None:
-                progress.update(task, completed=m["global_step"], total=m["total_steps"])
+    def __enter__(self) -> _GridBars:
+        self.progress.start()
+        return self
 
-            def on_episode(done: int, ret: float, length: int, task: Any = task) -> None:
-                progress.update(task, completed=done, total=episodes)
+    def __exit__(self, *exc: Any) -> None:
+        self.progress.stop()
 
-            result = grid.run_cell(
-                cell,
-                total_steps=total_steps,
-                episodes=episodes,
-                model=model,
-                env_options=env_opts,
-                on_update=on_update,
-                on_episode=on_episode,
-            )
-            if getattr(result, "interrupted", False):  # Ctrl-C: saved; rerun to continue
-                progress.stop()
-                typer.echo(f"{result.message}\ngrid stopped; run the same command to continue")
-                raise typer.Exit(130)
-            progress.remove_task(task)
-            progress.advance(overall)
+    def planned(self, cells: list[Any], todo: list[Any]) -> None:
+        done = len(cells) - len(todo)
+        self.overall = self.progress.add_task(f"grid ({done} of {len(cells)} done)",
+                                              total=len(cells), completed=done)
+
+    def started(self, cell: Any, total: int) -> None:
+        self.task = self.progress.add_task(f"{cell.env} {cell.agent} seed {cell.seed}",
+                                           total=total)
+
+    def advanced(self, cell: Any, done: int, total: int) -> None:
+        self.progress.update(self.task, completed=done, total=total)
+
+    def finished(self, cell: Any) -> None:
+        self.progress.remove_task(self.task)
+        self.progress.advance(self.overall)
 
 
 def _stop_on_sigterm() -> None:

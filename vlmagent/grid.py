@@ -23,7 +23,7 @@ import shutil
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from vlmagent.errors import VlmAgentError
 
@@ -98,8 +98,6 @@ def run_cell(
 ) -> Any:
     """Make one cell (whatever :meth:`Cell.state` says is missing)."""
     from vlmagent import runs
-    from vlmagent.evaluate import evaluate
-    from vlmagent.fileio import write_json_atomic
 
     env_opts = dict(env_options or {})
     state = cell.state()
@@ -133,26 +131,83 @@ def run_cell(
             return result  # interrupted: no final policy to evaluate yet
         final = cell.path / "final"
         agent, info = runs.load_for_eval(final)
-        stats = evaluate(agent, cell.env, episodes=episodes, seed=cell.seed,
-                         env_options=dict(info.get("env_options") or env_opts),
-                         on_episode=on_episode)
-        row = runs.result_row("eval", cell.env, agent.kind, runs.agent_model(agent), cell.seed,
-                              False, stats, checkpoint=str(final.resolve()),
-                              global_step=info.get("global_step"))
-        write_json_atomic(cell.eval_path / "result.json", row)
-        return row
+        return runs.evaluate_to_result(
+            agent, cell.env, cell.eval_path, kind="eval", episodes=episodes, seed=cell.seed,
+            env_options=dict(info.get("env_options") or env_opts), on_episode=on_episode,
+            extra={"checkpoint": str(final.resolve()), "global_step": info.get("global_step")},
+        ).row
     kind = "vlm" if cell.agent == "zeroshot" else "random"
     agent = runs.build_agent(kind, cell.env, env_opts, vlm_opts if kind == "vlm" else {}, cell.seed)
-    stats = evaluate(
-        agent,
-        cell.env,
-        episodes=episodes,
-        seed=cell.seed,
-        env_options=env_opts,
-        on_episode=on_episode,
-    )
-    row = runs.result_row(
-        "zeroshot", cell.env, kind, runs.agent_model(agent), cell.seed, False, stats
-    )
-    write_json_atomic(cell.path / "result.json", row)
-    return row
+    return runs.evaluate_to_result(
+        agent, cell.env, cell.path, kind="zeroshot", episodes=episodes, seed=cell.seed,
+        env_options=env_opts, on_episode=on_episode,
+    ).row
+
+
+class GridProgress(Protocol):
+    """What :func:`run_grid` reports as it goes (the CLI draws progress bars from it)."""
+
+    def planned(self, cells: list[Cell], todo: list[Cell]) -> None:
+        """Before the first cell: all cells, and those still to make."""
+
+    def started(self, cell: Cell, total: int) -> None:
+        """A cell starts: ``total`` env steps (train cells) or episodes."""
+
+    def advanced(self, cell: Cell, done: int, total: int) -> None:
+        """``done`` of ``total`` steps or episodes of the current cell."""
+
+    def finished(self, cell: Cell) -> None:
+        """The cell is made."""
+
+
+@dataclass
+class GridRun:
+    """What :func:`run_grid` did."""
+
+    cells: list[Cell]
+    interrupted: Any = None
+    """The TrainResult of the cell that was stopped (Ctrl-C, SIGTERM), else None."""
+
+
+def run_grid(
+    out: Path,
+    envs: Sequence[str],
+    agents: Sequence[str],
+    seeds: int,
+    *,
+    total_steps: int,
+    episodes: int,
+    model: str | None = None,
+    env_options: dict[str, Any] | None = None,
+    progress: GridProgress | None = None,
+) -> GridRun:
+    """Make every cell of the grid that is not done yet (:func:`plan`, :func:`run_cell`).
+
+    Interrupt policy: a train cell stopped by Ctrl-C or SIGTERM has saved its last
+    finished update; the grid stops there (returning that result in
+    :attr:`GridRun.interrupted`) and the same call later continues from it.
+    """
+    cells = plan(out, envs, agents, seeds)
+    todo = [c for c in cells if c.state() != "done"]
+    if progress is not None:
+        progress.planned(cells, todo)
+    for cell in todo:
+        unit = total_steps if cell.trains else episodes
+        if progress is not None:
+            progress.started(cell, unit)
+
+        def on_update(m: dict[str, Any], cell: Cell = cell) -> None:
+            if progress is not None:
+                progress.advanced(cell, m["global_step"], m["total_steps"])
+
+        def on_episode(done: int, ret: float, length: int, cell: Cell = cell) -> None:
+            if progress is not None:
+                progress.advanced(cell, done, episodes)
+
+        result = run_cell(cell, total_steps=total_steps, episodes=episodes, model=model,
+                          env_options=env_options, on_update=on_update, on_episode=on_episode)
+        if getattr(result, "interrupted", False):
+            return GridRun(cells, interrupted=result)
+        if progress is not None:
+            progress.finished(cell)
+    return GridRun(cells)

@@ -1,19 +1,42 @@
-"""What `vlmagent train` and `vlmagent eval` do, as library calls (the CLI only prints).
+"""What the commands do, as library calls (the CLI only parses and prints).
 
-Also used by `vlmagent compare`'s orchestration, so every run of the grid is made the
-same way as a run started by hand.
+Train, resume, evaluate into a ``result.json``, and where runs go by default. Also used
+by `vlmagent compare`'s grid (:mod:`vlmagent.grid`), so every run of the grid is made
+the same way as a run started by hand.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from vlmagent.errors import VlmAgentError
 from vlmagent.evaluate import EpisodeStats
 from vlmagent.provenance import provenance
+
+#: Where runs go when no ``--out`` is given.
+RUNS_ROOT = Path("runs")
+
+
+def default_run_dir(
+    command: str, env: str | None = None, agent: str | None = None, seed: int | None = None
+) -> Path:
+    """``runs/COMMAND/ENV-AGENT-seedS`` (the parts given; ``runs/COMMAND`` with none).
+
+    A train run never reuses a folder that holds one: ``-2``, ``-3``, ... are appended
+    (:func:`fresh_run_dir`); the results of other commands are overwritten.
+    """
+    parts = [env.replace("/", "_")] if env else []
+    parts += [agent] if agent else []
+    parts += [f"seed{seed}"] if seed is not None else []
+    root = RUNS_ROOT / command
+    if not parts:
+        return root
+    stem = "-".join(parts)
+    return fresh_run_dir(root, stem) if command == "train" else root / stem
 
 
 def fresh_run_dir(root: Path, stem: str) -> Path:
@@ -53,6 +76,23 @@ def build_agent(
 
     seed_everything(seed)
     return make_agent(agent_kind, env=env, env_options=env_options, **options)
+
+
+def cnn_dry_run_report(
+    env: str, env_options: dict[str, Any], options: dict[str, Any], seed: int
+) -> dict[str, Any]:
+    """The CNN agent's parameter counts and fp32 weight bytes (the VLM's ``--dry-run``
+    report has the same keys; see :func:`vlmagent.models.dry_run_report`)."""
+    policy = build_agent("cnn", env, env_options, options, seed)
+    n = sum(p.numel() for p in policy.parameters())
+    return {
+        "family": "cnn",
+        "total_params": n,
+        "trainable_params": n,
+        "lora_params": 0,
+        "value_head_params": sum(p.numel() for p in policy.critic.parameters()),
+        "weight_bytes": 4 * n,
+    }
 
 
 def start_training(
@@ -124,6 +164,67 @@ def result_row(
         **stats.to_dict(),
         "provenance": provenance(),
     }
+
+
+@dataclass
+class Evaluation:
+    """What :func:`evaluate_to_result` did."""
+
+    row: dict[str, Any]
+    """The result row, as written to ``result_path``."""
+    stats: EpisodeStats
+    result_path: Path
+    html_bytes: int | None = None
+    """Size of the episode page, when one was written."""
+
+
+def evaluate_to_result(
+    agent: Any,
+    env: str,
+    out_dir: Path,
+    *,
+    kind: str,
+    episodes: int,
+    seed: int,
+    greedy: bool = False,
+    env_options: dict[str, Any] | None = None,
+    extra: dict[str, Any] | None = None,
+    on_episode: Callable[[int, float, int], None] | None = None,
+    gif: Path | None = None,
+    html: Path | None = None,
+    html_title: str = "",
+) -> Evaluation:
+    """Evaluate ``agent`` on ``episodes`` fixed episodes, build the result row
+    (:func:`result_row`, ``kind`` = ``zeroshot`` or ``eval``, plus ``extra``) and write it
+    to ``out_dir/result.json``.
+
+    ``gif``: also an animated GIF of one episode; ``html``: also the episode viewer's page
+    of every episode (:mod:`vlmagent.viewer`); both paths are recorded in the row.
+    """
+    from vlmagent.evaluate import evaluate
+    from vlmagent.fileio import write_json_atomic
+
+    env_opts = dict(env_options or {})
+    stats = evaluate(agent, env, episodes=episodes, seed=seed, greedy=greedy,
+                     env_options=env_opts, on_episode=on_episode,
+                     record=episodes if html is not None else 0)
+    row = result_row(kind, env, agent.kind, agent_model(agent), seed, greedy, stats,
+                     **(extra or {}))
+    if gif is not None:
+        from vlmagent.gif import record_gif
+
+        record_gif(agent, env, gif, seed=seed, greedy=greedy, env_options=env_opts)
+        row["gif"] = str(gif)
+    size = None
+    if html is not None:
+        from vlmagent.viewer import result_meta, write_episode_report
+
+        size = write_episode_report(html, stats.records, agent, title=html_title,
+                                    meta=result_meta(row))
+        row["html"] = str(html)
+    path = Path(out_dir) / "result.json"
+    write_json_atomic(path, row)
+    return Evaluation(row, stats, path, size)
 
 
 def agent_model(agent: Any) -> str | None:

@@ -48,7 +48,8 @@ def make_agent(
     """Build an agent for env ``env``.
 
     ``kind`` is ``vlm`` (options: the fields of :class:`vlmagent.agents.vlm.VLMConfig`),
-    ``cnn`` (options: ``image_size``, ``hidden_size``) or ``random`` (no options).
+    ``cnn`` (options: the fields of :class:`vlmagent.agents.config.CNNConfig`) or
+    ``random`` (no options).
     The action names come from the env and its ``env_options``.
     """
     from vlmagent.envs import action_names

@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from vlmagent.agents.base import Agent, Obs
+from vlmagent.agents.config import CNNConfig
 from vlmagent.errors import VlmAgentError
 
 WEIGHTS_FILE = "model.safetensors"
@@ -44,7 +45,10 @@ class CNNAgent(Agent):
     kind = "cnn"
 
     def __init__(
-        self, action_names: Sequence[str], image_size: int = 64, hidden_size: int = 512
+        self,
+        action_names: Sequence[str],
+        image_size: int = CNNConfig.image_size,
+        hidden_size: int = CNNConfig.hidden_size,
     ) -> None:
         super().__init__(action_names)
         if image_size < 36:
@@ -126,6 +130,6 @@ class CNNAgent(Agent):
         """Rebuild (untrained) from :meth:`describe`'s dict."""
         return cls(
             description["action_names"],
-            image_size=int(description.get("image_size", 64)),
-            hidden_size=int(description.get("hidden_size", 512)),
+            image_size=int(description.get("image_size", CNNConfig.image_size)),
+            hidden_size=int(description.get("hidden_size", CNNConfig.hidden_size)),
         )

@@ -1,13 +1,18 @@
-"""The VLM agent's settings: a light module (no torch), so the CLI can show the defaults."""
+"""The agents' settings (VLM, CNN): a light module (no torch), so the CLI can show them.
+
+Each field's docstring is its help; the CLI's options are generated from the fields
+(:mod:`vlmagent.settings`).
+"""
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from vlmagent.errors import VlmAgentError
 from vlmagent.prompts import DEFAULT_ACTION_TEMPLATE, DEFAULT_STATE_TEMPLATE
+from vlmagent.settings import cli
 
 #: The paper's model (``--model HuggingFaceM4/idefics-9b-instruct``).
 PAPER_MODEL = "HuggingFaceM4/idefics-9b-instruct"
@@ -19,7 +24,7 @@ DEFAULT_MODEL = "tiny"
 class VLMConfig:
     """Everything needed to build (and rebuild) a VLM agent."""
 
-    model: str = DEFAULT_MODEL
+    model: str = field(default=DEFAULT_MODEL, metadata=cli("--model", "-m"))
     """Hugging Face hub id, local model directory, or ``tiny`` (the bundled model)."""
     scoring: str = "prefix"
     """``prefix`` (shared prefix, one packed forward per state; default) or ``full``
@@ -40,15 +45,15 @@ class VLMConfig:
     """LoRA dropout (the paper's 0)."""
     lora_targets: str = "q_proj,k_proj,v_proj"
     """Module names (comma-separated), a regex, or ``language`` (language model only)."""
-    use_image: bool = True
-    """Give the model the image (``--no-image`` ablation turns it off)."""
-    use_text: bool = True
-    """Give the model the description (``--no-text`` ablation turns it off)."""
+    use_image: bool = field(default=True, metadata=cli("--no-image", invert=True))
+    """Give the model the image (off: the ablation that leaves the image out)."""
+    use_text: bool = field(default=True, metadata=cli("--no-text", invert=True))
+    """Give the model the description (off: the ablation that leaves the text out)."""
     state_template: str = DEFAULT_STATE_TEMPLATE
     """State prompt; ``{}`` is replaced by the environment's description."""
     action_template: str = DEFAULT_ACTION_TEMPLATE
     """Action prompt; ``{}`` is replaced by each action's name."""
-    trust_remote_code: bool = False
+    trust_remote_code: bool = field(default=False, metadata=cli(flag=True))
     """Allow custom modelling code from the hub (off unless asked)."""
     value_input: str = "last"
     """What the value head reads from the prefix pass: ``last`` (the hidden state of the
@@ -68,3 +73,14 @@ class VLMConfig:
     def from_dict(cls, data: dict[str, Any]) -> VLMConfig:
         known = {f for f in cls.__dataclass_fields__}
         return cls(**{k: v for k, v in data.items() if k in known})
+
+
+@dataclass(frozen=True)
+class CNNConfig:
+    """The CNN baseline's settings (:class:`vlmagent.agents.cnn.CNNAgent`)."""
+
+    image_size: int = 64
+    """Side of the network's input image (the observation is area-resized to it; at least
+    36)."""
+    hidden_size: int = 512
+    """Width of the fully connected layer after the convolutions."""

@@ -256,17 +256,16 @@ class VLMAgent(Agent):
         self.value_head.load_state_dict(load_file(str(path), device=str(self.device)))
 
     def describe(self) -> dict[str, Any]:
-        cfg = asdict(self.cfg)
+        """Each setting once, under ``config`` (what :meth:`from_description` rebuilds
+        from); beside it only what loading resolved (the model's path, family, device, ...).
+        Older descriptions that also repeat the config keys at the top level load the
+        same: only ``config`` is read."""
         return {
             "kind": self.kind,
             "action_names": self.action_names,
             "model": self.source,
             "family": self.family.name,
-            "config": cfg,
-            **{k: cfg[k] for k in ("scoring", "action_norm", "lora_r", "lora_alpha",
-                                   "lora_dropout", "lora_targets", "use_image", "use_text",
-                                   "state_template", "action_template", "quantize",
-                                   "dtype", "device")},
+            "config": asdict(self.cfg),
             "resolved": {"device": str(self.loaded.device), "dtype": str(self.loaded.dtype),
                          "quantize": self.loaded.quantize},
             "chat_template": self.prompts.describe()["chat_template"],

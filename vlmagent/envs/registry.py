@@ -12,14 +12,18 @@ from typing import Any
 
 import gymnasium as gym
 
+from vlmagent.envs.config import EnvConfig, check_actions
 from vlmagent.envs.frozenlake import FROZENLAKE_ACTIONS, RandomMapFrozenLake
 from vlmagent.envs.wrappers import (
+    FROZENLAKE,
     MACRO_ACTIONS,
+    MINIGRID,
     NATIVE_MINIGRID_ACTIONS,
     MacroActions,
     NamedActions,
     RGBObservation,
     TextObservation,
+    World,
 )
 from vlmagent.errors import VlmAgentError
 
@@ -33,6 +37,8 @@ class EnvSpec:
     base_id: str | None
     """The MiniGrid/BabyAI id underneath, or None for FrozenLake."""
     summary: str
+    world: World = MINIGRID
+    """How its states are drawn and described."""
 
 
 ENVS: dict[str, EnvSpec] = {
@@ -41,6 +47,7 @@ ENVS: dict[str, EnvSpec] = {
         "vlmagent/FrozenLake-v0",
         None,
         "FrozenLake 8x8, not slippery, new random holes every reset, 100 steps",
+        FROZENLAKE,
     ),
     "fetch": EnvSpec(
         "fetch",
@@ -56,13 +63,6 @@ ENVS: dict[str, EnvSpec] = {
     ),
 }
 
-#: Options every env accepts (``make_env(name, **options)``).
-ENV_OPTIONS = ("image_size", "fov", "actions", "size", "max_steps")
-
-
-#: Observation sides accepted (pixels): every VLM resizes to well under the maximum, and a
-#: 5000-pixel frame made each env step take seconds.
-MIN_IMAGE_SIZE, MAX_IMAGE_SIZE = 8, 1024
 
 def env_names() -> list[str]:
     """Short names of the registered environments."""
@@ -92,62 +92,42 @@ def resolve(name: str) -> tuple[str | None, str]:
     )
 
 
-def action_names(name: str, actions: str = "macro", **_: Any) -> list[str]:
+def action_names(name: str, actions: str = EnvConfig.actions, **_: Any) -> list[str]:
     """The English action names of env ``name`` with these options (no env is built)."""
     base_id, _canon = resolve(name)
     if base_id is None:
         return list(FROZENLAKE_ACTIONS)
     return (
-        list(MACRO_ACTIONS) if _check_actions(actions) == "macro" else list(NATIVE_MINIGRID_ACTIONS)
+        list(MACRO_ACTIONS) if check_actions(actions) == "macro" else list(NATIVE_MINIGRID_ACTIONS)
     )
 
 
-def _check_actions(actions: str) -> str:
-    if actions not in ("macro", "native"):
-        raise VlmAgentError(f"--actions must be 'macro' or 'native', not {actions!r}")
-    return actions
-
-
-def make_env(
-    name: str,
-    *,
-    image_size: int = 224,
-    fov: int = 1,
-    actions: str = "macro",
-    size: int = 8,
-    max_steps: int | None = None,
-) -> gym.Env:
+def make_env(name: str, **options: Any) -> gym.Env:
     """Build env ``name`` with image+text observations.
 
-    Args:
-        name: a short name (``env_names()``), a ``vlmagent/...`` id, or a MiniGrid/BabyAI id.
-        image_size: side of the square RGB observation, in pixels.
-        fov: FrozenLake only: traps and walls within this Manhattan distance are described.
-        actions: MiniGrid only: ``macro`` (the paper's five) or ``native`` (MiniGrid's seven).
-        size: FrozenLake only: side of the map.
-        max_steps: episode step limit; default 100 for FrozenLake, the env's own for MiniGrid.
+    ``name``: a short name (``env_names()``), a ``vlmagent/...`` id, or a MiniGrid/BabyAI
+    id. ``options``: the fields of :class:`~vlmagent.envs.config.EnvConfig` (``image_size``,
+    ``fov``, ``actions``, ``size``, ``max_steps``), which also holds their defaults.
     """
-    if not MIN_IMAGE_SIZE <= image_size <= MAX_IMAGE_SIZE:
-        raise VlmAgentError(
-            f"image size must be {MIN_IMAGE_SIZE} to {MAX_IMAGE_SIZE} pixels, not {image_size}"
-        )
-    base_id, _canon = resolve(name)
+    cfg = EnvConfig.from_options(options)
+    base_id, canon = resolve(name)
+    world = ENVS[canon].world if canon in ENVS else MINIGRID
     if base_id is None:
-        if size < 2:
-            raise VlmAgentError(f"FrozenLake size must be at least 2, not {size}")
-        env: gym.Env = RandomMapFrozenLake(size=size)
-        env = gym.wrappers.TimeLimit(env, max_episode_steps=max_steps or 100)
+        if cfg.size < 2:
+            raise VlmAgentError(f"FrozenLake size must be at least 2, not {cfg.size}")
+        env: gym.Env = RandomMapFrozenLake(size=cfg.size)
+        env = gym.wrappers.TimeLimit(env, max_episode_steps=cfg.max_steps or 100)
         env = NamedActions(env, FROZENLAKE_ACTIONS)
     else:
         _minigrid_ids()
-        kwargs = {} if max_steps is None else {"max_steps": int(max_steps)}
+        kwargs = {} if cfg.max_steps is None else {"max_steps": int(cfg.max_steps)}
         env = gym.make(base_id, **kwargs)
-        if _check_actions(actions) == "macro":
+        if check_actions(cfg.actions) == "macro":
             env = MacroActions(env)
         else:
             env = NamedActions(env, NATIVE_MINIGRID_ACTIONS)
-    env = RGBObservation(env, image_size)
-    return TextObservation(env, fov=fov)
+    env = RGBObservation(env, cfg.image_size, world=world)
+    return TextObservation(env, fov=cfg.fov, world=world)
 
 
 def make_vec_env(

@@ -7,6 +7,10 @@ One transformation each, the observation/action space set in ``__init__``:
 - :class:`NamedActions` - exposes ``action_names`` for envs that keep their own actions.
 - :class:`RGBObservation` - the observation becomes ``{"image": full-grid RGB frame}``.
 - :class:`TextObservation` - adds ``"text"``, the rule-based description of the state.
+
+How a state is drawn and described depends on the game underneath: a :class:`World`
+(:data:`FROZENLAKE`, :data:`MINIGRID`) carries both, and the env spec says which one an
+env uses (dispatch on data, not on attributes of the base env).
 """
 
 from __future__ import annotations
@@ -14,7 +18,8 @@ from __future__ import annotations
 import contextlib
 import io
 import string
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
@@ -23,6 +28,36 @@ from gymnasium import spaces
 
 from vlmagent.envs.describe import describe_frozenlake, describe_minigrid_env
 from vlmagent.envs.render import FrozenLakeRenderer
+
+
+@dataclass(frozen=True)
+class World:
+    """How the states of one game are drawn and described."""
+
+    name: str
+    renderer: Callable[[int], Callable[[Any], np.ndarray]]
+    """``renderer(size)(base_env)``: the full-grid RGB frame, ``size`` x ``size``."""
+    describe: Callable[[Any, str, Sequence[str], int], str]
+    """``describe(base_env, last_action, action_names, fov)``: the English description."""
+
+
+def _frozenlake_renderer(size: int) -> Callable[[Any], np.ndarray]:
+    renderer = FrozenLakeRenderer(size)
+    return lambda base: renderer.render(base.desc, base.s)
+
+
+def _describe_frozenlake(base: Any, last: str, names: Sequence[str], fov: int) -> str:
+    row, col = divmod(int(base.s), base.desc.shape[1])
+    return describe_frozenlake(base.desc, row, col, last, fov)
+
+
+FROZENLAKE = World("frozenlake", _frozenlake_renderer, _describe_frozenlake)
+MINIGRID = World(
+    "minigrid",
+    lambda size: lambda base: minigrid_frame(base, size),
+    lambda base, last, names, fov: describe_minigrid_env(base, names),
+)
+
 
 MACRO_ACTIONS: dict[str, tuple[int, ...]] = {
     # MiniGrid native: 0 left, 1 right, 2 forward, 3 pickup, 4 drop, 5 toggle, 6 done.
@@ -107,10 +142,11 @@ class MacroActions(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
 
 class RGBObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
-    """Replace the observation by ``{"image": full-grid RGB frame}``, ``size`` x ``size``."""
+    """Replace the observation by ``{"image": full-grid RGB frame}``, ``size`` x ``size``,
+    drawn as ``world`` draws its states."""
 
-    def __init__(self, env: gym.Env, size: int = 224) -> None:
-        gym.utils.RecordConstructorArgs.__init__(self, size=size)
+    def __init__(self, env: gym.Env, size: int = 224, world: World = MINIGRID) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, size=size, world=world)
         super().__init__(env)
         self.image_size = int(size)
         # The only render mode is our own fast frame; the base env's pygame modes are hidden.
@@ -118,15 +154,11 @@ class RGBObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         self.observation_space = spaces.Dict(
             {"image": spaces.Box(0, 255, (self.image_size, self.image_size, 3), np.uint8)}
         )
-        base = env.unwrapped
-        self._frozenlake = hasattr(base, "desc") and not hasattr(base, "grid")
-        self._fl_renderer = FrozenLakeRenderer(self.image_size) if self._frozenlake else None
+        self.world = world
+        self._render = world.renderer(self.image_size)
 
     def frame(self) -> np.ndarray:
-        base = self.env.unwrapped
-        if self._frozenlake:
-            return self._fl_renderer.render(base.desc, base.s)
-        return minigrid_frame(base, self.image_size)
+        return self._render(self.env.unwrapped)
 
     @property
     def render_mode(self) -> str:
@@ -156,25 +188,21 @@ class TextObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Add ``"text"``: the English description of the state (see :mod:`vlmagent.envs.describe`).
 
     Tracks the last action's name, which the FrozenLake description starts with.
+    ``world`` says how the game's states are described.
     """
 
-    def __init__(self, env: gym.Env, fov: int = 1) -> None:
-        gym.utils.RecordConstructorArgs.__init__(self, fov=fov)
+    def __init__(self, env: gym.Env, fov: int = 1, world: World = MINIGRID) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, fov=fov, world=world)
         super().__init__(env)
         assert isinstance(env.observation_space, spaces.Dict)
         self.fov = int(fov)
         self.observation_space = spaces.Dict({**env.observation_space.spaces, "text": text_space()})
         self._names = list(env.get_wrapper_attr("action_names"))
-        base = env.unwrapped
-        self._frozenlake = hasattr(base, "desc") and not hasattr(base, "grid")
+        self.world = world
         self._last = "noop"
 
     def describe(self) -> str:
-        base = self.env.unwrapped
-        if self._frozenlake:
-            row, col = divmod(int(base.s), base.desc.shape[1])
-            return describe_frozenlake(base.desc, row, col, self._last, self.fov)
-        return describe_minigrid_env(base, self._names)
+        return self.world.describe(self.env.unwrapped, self._last, self._names, self.fov)
 
     def reset(self, **kwargs: Any) -> tuple[dict[str, Any], dict[str, Any]]:
         obs, info = self.env.reset(**kwargs)

@@ -10,10 +10,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from vlmagent.errors import VlmAgentError
+from vlmagent.settings import cli
 
 
 @dataclass(frozen=True)
@@ -79,7 +80,7 @@ class PPOConfig:
     whole ``batch`` (the rollout's real transitions). With small minibatches and sparse
     rewards, per-minibatch normalization scales a minibatch without any episode outcome
     (pure noise) up to the same size as one that holds the outcomes."""
-    seed: int = 1
+    seed: int = field(default=1, metadata=cli("--seed", "-s"))
     """Seed of torch/numpy/random and of the env resets (``seed + i`` for env i)."""
     eval_every: int = 0
     """Evaluate every this many steps on held-out seeds (0: never)."""

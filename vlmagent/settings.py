@@ -1,0 +1,204 @@
+"""Settings declared once: config dataclasses -> command-line options.
+
+A setting lives in exactly one place, a field of a config dataclass (``PPOConfig``,
+``VLMConfig``, ``CNNConfig``, ``EnvConfig``): its name, type, default, and its help (the
+attribute docstring under the field). The CLI's options are generated from those fields,
+as CleanRL's ``Args`` + tyro and TRL's ``HfArgumentParser`` do, so a new field becomes an
+option with no second edit. Field metadata (:func:`cli`) only says how a field is spelled
+on the command line when the default spelling (``--field-name``, ``--flag/--no-flag``)
+is not the one users know.
+
+Every generated option defaults to None ("not given"): the command then gets only the
+settings the user gave, and the preset or the dataclass fills in the rest. Light: no
+torch, so ``vlmagent --help`` stays instant.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import functools
+import inspect
+import re
+import textwrap
+import types
+import typing
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Annotated, Any, TypeVar
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+@dataclass(frozen=True)
+class CliSpelling:
+    """How one field is spelled on the command line (see :func:`cli`)."""
+
+    names: tuple[str, ...] = ()
+    invert: bool = False
+    flag: bool = False
+
+
+def cli(*names: str, invert: bool = False, flag: bool = False) -> dict[str, Any]:
+    """Field metadata for a field whose option is not plain ``--field-name``.
+
+    ``names``: the option's names (``"--seed", "-s"``). ``invert``: a one-way flag that
+    sets the (boolean) field to False (``--no-image`` for ``use_image``). ``flag``: a
+    one-way flag that sets it to True (``--trust-remote-code``, no ``--no-`` form).
+    """
+    return {"cli": CliSpelling(tuple(names), invert, flag)}
+
+
+@functools.cache
+def field_docs(cls: type) -> dict[str, str]:
+    """The attribute docstrings of a dataclass (the string literal under each field)."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    docs: dict[str, str] = {}
+    for node, nxt in zip(body, body[1:], strict=False):
+        if (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(node.target, ast.Name)
+            and isinstance(nxt, ast.Expr)
+            and isinstance(nxt.value, ast.Constant)
+            and isinstance(nxt.value.value, str)
+        ):
+            docs[node.target.id] = inspect.cleandoc(nxt.value.value)
+    return docs
+
+
+def help_text(doc: str) -> str:
+    """A docstring as one line of CLI help (``x`` -> 'x', rich markup escaped)."""
+    from rich.markup import escape
+
+    text = " ".join(doc.split())
+    text = re.sub(r"``([^`]+)``", r"'\1'", text)
+    return escape(text)
+
+
+@dataclass(frozen=True)
+class OptionGroup:
+    """The fields of one config dataclass as options of a command.
+
+    ``name`` is the keyword under which the command receives ``{field: value}`` of the
+    options the user gave; ``prefix`` goes before each option name and parameter
+    (``cnn`` -> ``--cnn-image-size``); ``exclude`` leaves fields out.
+    """
+
+    name: str
+    cls: type
+    panel: str | None = None
+    prefix: str = ""
+    exclude: tuple[str, ...] = ()
+    show_default: bool = True
+
+    def fields(self) -> list[dataclasses.Field]:
+        return [f for f in dataclasses.fields(self.cls) if f.name not in self.exclude]
+
+    def param_name(self, field: str) -> str:
+        return f"{self.prefix}_{field}" if self.prefix else field
+
+    def parameters(self) -> list[inspect.Parameter]:
+        """One keyword-only ``typer.Option`` parameter per field, default None."""
+        import typer
+
+        hints = typing.get_type_hints(self.cls)
+        docs = field_docs(self.cls)
+        params = []
+        for f in self.fields():
+            spell: CliSpelling = f.metadata.get("cli", CliSpelling())
+            base = _base_type(hints[f.name])
+            dash = f.name.replace("_", "-")
+            if self.prefix:
+                dash = f"{self.prefix}-{dash}"
+            help_ = help_text(docs.get(f.name, ""))
+            default = _field_default(f)
+            if self.show_default and default is not None and not (spell.invert or spell.flag):
+                help_ += f" (default {default})"
+            if spell.invert or spell.flag:
+                names = spell.names or (f"--{dash}",)
+                annotation: Any = bool
+                param_default: Any = False
+            else:
+                if spell.names:
+                    names = spell.names
+                elif base is bool:
+                    names = (f"--{dash}/--no-{dash}",)
+                else:
+                    names = (f"--{dash}",)
+                annotation = base | None
+                param_default = None
+            option = typer.Option(*names, help=help_, rich_help_panel=self.panel)
+            params.append(
+                inspect.Parameter(
+                    self.param_name(f.name),
+                    inspect.Parameter.KEYWORD_ONLY,
+                    default=param_default,
+                    annotation=Annotated[annotation, option],
+                )
+            )
+        return params
+
+    def collect(self, values: dict[str, Any]) -> dict[str, Any]:
+        """The given settings among the parsed option ``values`` (popped from it)."""
+        given: dict[str, Any] = {}
+        for f in self.fields():
+            spell: CliSpelling = f.metadata.get("cli", CliSpelling())
+            value = values.pop(self.param_name(f.name))
+            if spell.invert:
+                if value:
+                    given[f.name] = False
+            elif spell.flag:
+                if value:
+                    given[f.name] = True
+            elif value is not None:
+                given[f.name] = value
+        return given
+
+
+def _field_default(f: dataclasses.Field) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None
+
+
+def _base_type(hint: Any) -> Any:
+    """``float | None`` -> ``float``; other hints unchanged."""
+    if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        if len(args) == 1:
+            return args[0]
+    return hint
+
+
+def with_options(*groups: OptionGroup) -> Callable[[F], F]:
+    """Add the options of ``groups`` to a Typer command.
+
+    The command declares one parameter per group, named as the group (``ppo``, ``vlm``,
+    ...), which is not an option: it receives the dict of settings the user gave. The
+    generated signature (own options, then each group's) is what Typer reads.
+    """
+
+    def decorate(fn: F) -> F:
+        sig = inspect.signature(fn, eval_str=True)
+        group_names = {g.name for g in groups}
+        own = [p for p in sig.parameters.values() if p.name not in group_names]
+        extra = [p for g in groups for p in g.parameters()]
+        clash = {p.name for p in own} & {p.name for p in extra}
+        if clash:
+            raise TypeError(f"{fn.__name__}: options declared twice: {sorted(clash)}")
+
+        @functools.wraps(fn)
+        def wrapper(**kwargs: Any) -> Any:
+            settings = {g.name: g.collect(kwargs) for g in groups}
+            return fn(**kwargs, **settings)
+
+        params = own + extra
+        wrapper.__signature__ = sig.replace(parameters=params)  # type: ignore[attr-defined]
+        wrapper.__annotations__ = {p.name: p.annotation for p in params}
+        del wrapper.__wrapped__  # type: ignore[attr-defined]
+        return wrapper  # type: ignore[return-value]
+
+    return decorate
