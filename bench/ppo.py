@@ -177,7 +177,7 @@ def vlm_child(model_dir: str, scoring: str, steps: int) -> dict:
 
 
 def vlm(steps: int, size: str) -> dict:
-    from vlmagent.models.tiny import build_tiny_model
+    from vlmagent.testing.tiny import build_tiny_model
 
     out: dict = {"model": f"tiny idefics ({size}), fp32, CPU", "steps": steps}
     with tempfile.TemporaryDirectory() as tmp:

@@ -1,6 +1,6 @@
 """Scoring throughput: the shared-prefix KV-cache path against one forward per action.
 
-A ~20M-parameter random Idefics v1 (vlmagent.models.tiny size "20m", 224 px images,
+A ~20M-parameter random Idefics v1 (vlmagent.testing.tiny size "20m", 224 px images,
 14 px patches) is built in a temp dir and loaded through the normal ``--model DIR``
 path as a VLM agent with the paper's LoRA (r=64 on q/k/v everywhere). For each env,
 B states come from the env itself (resets and random steps: real descriptions and
@@ -123,7 +123,7 @@ def main() -> None:
 
     from vlmagent.agents.vlm import VLMAgent, VLMConfig
     from vlmagent.envs import action_names
-    from vlmagent.models.tiny import build_tiny_model
+    from vlmagent.testing.tiny import build_tiny_model
 
     tmp = tempfile.mkdtemp(prefix="vlmagent-bench-")
     model_dir = build_tiny_model("idefics", Path(tmp) / "idefics-20m", size="20m",

@@ -4,7 +4,7 @@
     python scripts/gpu_check.py --quick         # skip the ~1B-parameter throughput check
 
 Nothing is downloaded: the models are built locally from configs, as the tests do
-(``vlmagent.models.tiny``), and loaded through the same ``--model DIR`` path as hub
+(``vlmagent.testing.tiny``), and loaded through the same ``--model DIR`` path as hub
 models. Checks:
 
 - ``family/<name>/<bf16|4bit>``: each supported family loads on ``cuda`` in bf16 and in
@@ -164,9 +164,9 @@ def check_throughput(work: Path) -> dict[str, Any]:
 
     import torch
 
-    from vlmagent.models.tiny import TinySize, build_tiny_model
     from vlmagent.ppo.config import preset
     from vlmagent.ppo.trainer import train
+    from vlmagent.testing.tiny import TinySize, build_tiny_model
 
     # idefics-9b's layout (LLaMA decoder with gated cross-attention, CLIP-style vision
     # tower, perceiver resampler) at about 1B parameters, random weights.
@@ -237,7 +237,7 @@ def main() -> int:
     if args.device == "cuda" and not torch.cuda.is_available():
         print("gpu_check: no CUDA device here; run this on a machine with a GPU")
         return 2
-    from vlmagent.models.tiny import TINY_FAMILIES, TinySize, build_tiny_model
+    from vlmagent.testing.tiny import TINY_FAMILIES, TinySize, build_tiny_model
 
     families = [f for f in (args.families.split(",") if args.families else TINY_FAMILIES)
                 if f]

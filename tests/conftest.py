@@ -11,7 +11,7 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 os.environ.setdefault("VLMAGENT_CACHE_DIR", tempfile.mkdtemp(prefix="vlmagent-cache-"))
 
 
-# --- tiny local models (vlmagent.models.tiny), built once per session -------------
+# --- tiny local models (vlmagent.testing.tiny), built once per session -------------
 import pytest  # noqa: E402
 
 
@@ -23,7 +23,7 @@ def tiny_model_dir(tmp_path_factory):
 
     def get(family: str = "idefics"):
         if family not in built:
-            from vlmagent.models.tiny import build_tiny_model
+            from vlmagent.testing.tiny import build_tiny_model
 
             built[family] = build_tiny_model(family, tmp_path_factory.mktemp(f"tiny-{family}"))
         return built[family]

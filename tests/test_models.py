@@ -15,7 +15,7 @@ from vlmagent.models.families import FAMILIES, family_for_model_type
 from vlmagent.models.loading import load_model
 from vlmagent.models.lora import apply_lora, count_lora_parameters, resolve_targets
 from vlmagent.models.quant import resolve_device, resolve_dtype, resolve_quantize
-from vlmagent.models.tiny import TINY_FAMILIES, build_tiny_model
+from vlmagent.testing.tiny import TINY_FAMILIES, build_tiny_model
 
 # HuggingFaceM4/idefics-9b-instruct's config.json (the values that shape the weights).
 IDEFICS_9B = {

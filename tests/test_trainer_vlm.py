@@ -26,7 +26,7 @@ def _one_thread_here(one_torch_thread):
 
 @pytest.fixture(scope="module")
 def tiny_idefics(tmp_path_factory):
-    from vlmagent.models.tiny import build_tiny_model
+    from vlmagent.testing.tiny import build_tiny_model
 
     return build_tiny_model("idefics", tmp_path_factory.mktemp("tiny") / "idefics")
 

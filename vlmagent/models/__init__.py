@@ -1,4 +1,6 @@
-"""Model loading (hub id / local dir), families, LoRA, quantization, tiny builders.
+"""Model loading (hub id / local dir), families, LoRA, quantization.
+
+(The tiny random models of tests and benchmarks are in :mod:`vlmagent.testing.tiny`.)
 
 Kept import-light (the CLI imports it): everything is re-exported lazily.
 """
@@ -15,8 +17,6 @@ _EXPORTS = {
     "Family": "vlmagent.models.families",
     "FAMILIES": "vlmagent.models.families",
     "family_for_model_type": "vlmagent.models.families",
-    "build_tiny_model": "vlmagent.models.tiny",
-    "TINY_FAMILIES": "vlmagent.models.tiny",
 }
 
 __all__ = [*_EXPORTS, "dry_run_report"]

@@ -85,7 +85,7 @@ def build_processor_and_model(cfg: PretrainConfig, tokenizer_texts: list[str]) -
     """A fresh Idefics v1 model and its processor, with a BPE trained on ``tokenizer_texts``."""
     import torch
 
-    from vlmagent.models.tiny import TinySize, build_idefics, build_tokenizer, image_specials
+    from vlmagent.testing.tiny import TinySize, build_idefics, build_tokenizer, image_specials
 
     size = TinySize(hidden=cfg.hidden, layers=cfg.layers, heads=cfg.heads,
                     intermediate=cfg.intermediate, vocab_size=cfg.vocab_size)
