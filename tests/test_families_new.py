@@ -17,6 +17,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+from vlmagent.agents.vlm import ValueHead
 from vlmagent.cli import app
 from vlmagent.errors import VlmAgentError
 from vlmagent.models.families import family_for_model_type
@@ -202,7 +203,9 @@ def test_dry_run_on_the_published_configs_counts_the_real_model(name, cls, publi
     head = getattr(text, "head_dim", None) or text.hidden_size // text.num_attention_heads
     h, q, kv = text.hidden_size, text.num_attention_heads * head, text.num_key_value_heads * head
     assert report["lora_params"] == text.num_hidden_layers * 64 * ((h + q) + 2 * (h + kv))
-    assert report["value_head_params"] == h * 1024 + 1024 + 1024 * 512 + 512 + 513
+    with torch.device("meta"):
+        head = ValueHead(h)
+    assert report["value_head_params"] == sum(p.numel() for p in head.parameters())
     assert report["total_params"] == published + report["trainable_params"]
 
 

@@ -9,7 +9,7 @@ import time
 import pytest
 import torch
 
-from vlmagent.agents.vlm import VLMConfig, dry_run_report
+from vlmagent.agents.vlm import ValueHead, VLMConfig, dry_run_report
 from vlmagent.errors import VlmAgentError
 from vlmagent.models.families import FAMILIES, family_for_model_type
 from vlmagent.models.loading import load_model
@@ -175,6 +175,10 @@ def test_idefics_9b_lora_count_on_the_meta_device():
     assert next(peft_model.parameters()).device.type == "meta"
 
 
+def _parameters(module: torch.nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
 def test_dry_run_on_a_config_only_directory(tmp_path, tiny_idefics_dir):
     only = tmp_path / "tiny-config-only"
     only.mkdir()
@@ -188,7 +192,7 @@ def test_dry_run_on_a_config_only_directory(tmp_path, tiny_idefics_dir):
     hidden = real.config.hidden_size
     assert report["family"] == "idefics"
     assert report["lora_params"] == lora
-    assert report["value_head_params"] == hidden * 1024 + 1024 + 1024 * 512 + 512 + 513
+    assert report["value_head_params"] == _parameters(ValueHead(hidden))
     assert report["trainable_params"] == lora + report["value_head_params"]
     assert report["total_params"] == base + report["trainable_params"]
     assert report["weight_bytes"] == 4 * report["total_params"]  # fp32, nothing quantized

@@ -19,11 +19,24 @@ def test_paper_preset_is_the_papers_settings():
 def test_default_presets():
     cpu = preset("default", "vlm")
     assert cpu.total_steps < preset("paper", "vlm").total_steps
-    assert cpu.batch_size == cpu.num_envs * cpu.num_steps
+    assert _rollout_samples(cpu) == cpu.batch_size
     cnn = preset("default", "cnn")
     assert (cnn.lr, cnn.total_steps) == (1e-4, 100_000)
     assert preset_names("vlm") == ["paper", "default"]
     assert preset("default", "random") == cnn
+
+
+def _rollout_samples(config: PPOConfig) -> int:
+    """Transitions in one rollout of ``config`` (a random agent on small FrozenLakes)."""
+    from vlmagent.agents.random import RandomAgent
+    from vlmagent.envs import action_names, make_vec_env
+    from vlmagent.ppo.rollout import EnvRunner, collect_rollout
+
+    envs = make_vec_env("frozenlake", config.num_envs, image_size=8)
+    runner = EnvRunner(envs, [config.seed + i for i in range(config.num_envs)])
+    rollout = collect_rollout(RandomAgent(action_names("frozenlake")), runner, config.num_steps)
+    envs.close()
+    return rollout.actions.numel()
 
 
 def test_configs_are_frozen_and_validated():
