@@ -40,7 +40,9 @@ F = TypeVar("F", bound=Callable[..., Any])
 
 
 def user_errors(fn: F) -> F:
-    """Turn VlmAgentError into one line on stderr and exit code 2 (no traceback)."""
+    """Turn VlmAgentError into one line on stderr and exit code 2 (no traceback); a
+    Ctrl-C outside training's own handler (loading a model, evaluating) into one line
+    and exit code 130."""
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
@@ -51,6 +53,11 @@ def user_errors(fn: F) -> F:
                 raise
             typer.echo(f"error: {e}", err=True)
             raise typer.Exit(2) from None
+        except KeyboardInterrupt:
+            if _debug():
+                raise
+            typer.echo("interrupted", err=True)
+            raise typer.Exit(130) from None
 
     return wrapper  # type: ignore[return-value]
 
@@ -356,11 +363,15 @@ def zeroshot(
     _print_result(console, ev, f"{env}: {agent} zero-shot ({ev.row['model'] or 'uniform'})", html)
 
 
-def _dry_run(env: str, env_opts: dict[str, Any], opts: dict[str, Any], json_: bool) -> None:
+def _dry_run(env: str, env_opts: dict[str, Any], opts: dict[str, Any], json_: bool,
+             minibatch_size: int | None = None) -> None:
+    """Parameter counts and the peak training memory estimate (for one PPO minibatch of
+    ``minibatch_size`` states on ``env``'s prompts; the default preset's without it)."""
     from vlmagent.envs import action_names
     from vlmagent.models import dry_run_report
 
-    report = dry_run_report(VLMConfig(**opts), len(action_names(env, **env_opts)))
+    report = dry_run_report(VLMConfig(**opts), len(action_names(env, **env_opts)), env=env,
+                            env_options=env_opts, minibatch_size=minibatch_size)
     if json_:
         typer.echo(json.dumps(report))
         return
@@ -435,7 +446,8 @@ def train(
     opts = runs.agent_options(agent, preset, vlm) if agent == "vlm" else cnn
     if dry_run:
         if agent == "vlm":
-            _dry_run(env, env_opts, opts, json_)
+            _dry_run(env, env_opts, opts, json_,
+                     minibatch_size=max(1, config.batch_size // config.num_minibatches))
         else:
             report = runs.cnn_dry_run_report(env, env_opts, opts, config.seed)
             typer.echo(json.dumps(report)) if json_ else _print_report(report)
