@@ -1,3 +1,3 @@
 """vlmagent: vision-language models as PPO policies in image+text gridworlds."""
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
