@@ -218,7 +218,8 @@ def test_train_command_runs_and_its_checkpoint_rebuilds(tiny_model_dir, tmp_path
     out = tmp_path / "run"
     res = CliRunner().invoke(app, [
         "train", "--env", "fetch", "--model", str(tiny_model_dir(family)), "--total-steps", "8",
-        "--num-envs", "2", "--num-steps", "4", "--image-size", "48", "--lora-r", "4",
+        "--num-envs", "2", "--num-steps", "4", "--num-minibatches", "2", "--image-size", "48",
+        "--lora-r", "4",
         "--eval-every", "0", "--final-eval-episodes", "0", "--out", str(out), "--json"])
     assert res.exit_code == 0, res.output
     summary = json.loads(res.output.strip().splitlines()[-1])

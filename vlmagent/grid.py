@@ -15,6 +15,8 @@ interrupted grid continues where it stopped.
 
 Each cell is made with the same library calls as ``vlmagent train`` / ``vlmagent
 zeroshot`` (:mod:`vlmagent.runs`): the grid adds no training logic of its own.
+:func:`run_grid` is the whole loop with its interrupt policy; the CLI only draws its
+progress (:class:`GridProgress`).
 """
 
 from __future__ import annotations
