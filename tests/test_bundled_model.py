@@ -28,6 +28,7 @@ def test_bundled_model_is_small_and_complete() -> None:
     assert size <= 25 * 2**20
 
 
+@pytest.mark.slow
 def test_default_model_is_the_bundled_one_and_loads_offline() -> None:
     for value in (None, "tiny"):
         loaded = load_model(value)
@@ -56,6 +57,7 @@ def test_processor_and_tokenizer_round_trip(tmp_path) -> None:
     assert np.array_equal(pixels(loaded.processor), pixels(again))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env", list(EPISODES))
 def test_zero_shot_beats_random(env: str) -> None:
     """Zero-shot beats random on the same evaluation seeds.

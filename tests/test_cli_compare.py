@@ -10,6 +10,7 @@ import subprocess
 import sys
 import time
 
+import pytest
 from PIL import Image
 from typer.testing import CliRunner
 
@@ -27,6 +28,7 @@ def metric_lines(run) -> list[dict]:
     return [{k: v for k, v in r.items() if k != "sps"} for r in rows]
 
 
+@pytest.mark.slow
 def test_grid_end_to_end_reuse_and_restart(tmp_path, tiny_idefics_dir) -> None:
     grid = tmp_path / "grid"
     common = ["--env", "frozenlake", "--seeds", "2", "--image-size", "48", "--out", grid,
@@ -93,6 +95,7 @@ def test_compare_existing_run_dirs_and_bad_inputs(tmp_path) -> None:
     assert res.exit_code == 2 and "unknown agents" in res.output
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_the_grid_at_the_interrupted_cell(tmp_path, default_sigint) -> None:
     grid = tmp_path / "grid"
     cmd = [sys.executable, "-m", "vlmagent", "compare", "--env", "frozenlake", "--agents",

@@ -34,6 +34,7 @@ def vlm_run(tmp_path_factory, tiny_idefics_dir):
     return out, json.loads(res.output.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 def test_train_writes_the_run_layout(vlm_run) -> None:
     out, summary = vlm_run
     assert summary["status"] == "completed" and summary["global_step"] == 64
@@ -51,6 +52,7 @@ def test_train_writes_the_run_layout(vlm_run) -> None:
         assert (final / name).is_file(), name
 
 
+@pytest.mark.slow
 def test_train_ends_comparing_the_final_policy_with_zero_shot(vlm_run) -> None:
     out, summary = vlm_run
     held = summary["heldout"]
@@ -65,6 +67,7 @@ def test_train_ends_comparing_the_final_policy_with_zero_shot(vlm_run) -> None:
         f"{held['start']['mean_return']:.2f} on 20 held-out episodes ({diff:+.2f})")
 
 
+@pytest.mark.slow
 def test_eval_rebuilds_the_trained_agent(vlm_run, tmp_path) -> None:
     out, _ = vlm_run
     res = invoke("eval", "--checkpoint", out / "final", "--episodes", "2", "--json",
@@ -83,6 +86,7 @@ def test_eval_rebuilds_the_trained_agent(vlm_run, tmp_path) -> None:
     assert json.loads((tmp_path / "ev" / "result.json").read_text()) == row
 
 
+@pytest.mark.slow
 def test_config_json_holds_each_setting_once(vlm_run, tmp_path) -> None:
     import shutil
 
@@ -103,6 +107,7 @@ def test_config_json_holds_each_setting_once(vlm_run, tmp_path) -> None:
     assert json.loads(res.output.strip().splitlines()[-1])["model"] == agent["model"]
 
 
+@pytest.mark.slow
 def test_eval_gif(vlm_run, tmp_path) -> None:
     out, _ = vlm_run
     gif = tmp_path / "episode.gif"
@@ -114,6 +119,7 @@ def test_eval_gif(vlm_run, tmp_path) -> None:
         assert im.size[0] > 48  # the frame plus the probability panel
 
 
+@pytest.mark.slow
 def test_resume_extends_a_run_like_an_uninterrupted_one(tiny_idefics_dir, tmp_path) -> None:
     common = ["--env", "frozenlake", "--agent", "cnn", "--cnn-image-size", "40", *SMALL,
               "--json", "--no-anneal-lr"]
@@ -130,6 +136,7 @@ def test_resume_extends_a_run_like_an_uninterrupted_one(tiny_idefics_dir, tmp_pa
     assert len(lines(tmp_path / "a")) == 3
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
 def test_ctrl_c_saves_a_checkpoint_and_says_how_to_resume(tmp_path, default_sigint, sig) -> None:
     out = tmp_path / "run"
@@ -182,6 +189,7 @@ def _one_error_line(res, needle: str) -> None:
     assert "Traceback" not in res.output
 
 
+@pytest.mark.slow
 def test_eval_bad_checkpoints(vlm_run, tmp_path) -> None:
     import shutil
 
@@ -235,6 +243,7 @@ def test_train_bad_inputs(args, needle, tmp_path) -> None:
     _one_error_line(invoke("train", *args, "--out", tmp_path / "r"), needle)
 
 
+@pytest.mark.slow
 def test_train_refuses_to_overwrite_a_run(vlm_run) -> None:
     out, _ = vlm_run
     _one_error_line(invoke("train", "--env", "fetch", "--agent", "cnn", "--out", out), "--resume")
@@ -249,6 +258,7 @@ def test_train_with_the_progress_display(tmp_path) -> None:
     assert "held-out episodes" in res.output and " vs random " in res.output
 
 
+@pytest.mark.slow
 def test_accelerate_launch_two_processes_through_the_cli(tmp_path) -> None:
     import shutil
 

@@ -129,6 +129,7 @@ def test_zeroshot_bad_inputs(args, msg) -> None:
     assert msg in res.output and "Traceback" not in res.output
 
 
+@pytest.mark.slow
 def test_zeroshot_vlm_through_the_cli(tmp_path, tiny_idefics_dir) -> None:
     out = tmp_path / "zs"
     res = CliRunner().invoke(

@@ -59,6 +59,7 @@ def model_inputs(lm, text: str = TEXT, action: str = ACTIONS[1]) -> dict:
 
 
 # ----------------------------------------------------------------- the features are live
+@pytest.mark.slow
 @pytest.mark.parametrize("family", QWEN, ids=QWEN)
 def test_mrope_positions_are_not_token_counts(loaded, family):
     """After the image, M-RoPE positions run behind the token index (a 5 x 5 token image
@@ -153,6 +154,7 @@ def test_language_lora_preset_is_the_language_models_qkv_only(loaded, family):
     assert any(k in n for n, _ in lm.model.named_modules() for k in ("visual", "vision_tower"))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("family", NEW, ids=NEW)
 def test_value_head_reads_the_text_models_hidden_size(loaded, family):
     lm = loaded(family)
@@ -183,6 +185,7 @@ REAL = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("name", "cls", "published"), REAL, ids=[r[0] for r in REAL])
 def test_dry_run_on_the_published_configs_counts_the_real_model(name, cls, published):
     import transformers
@@ -210,6 +213,7 @@ def test_dry_run_on_the_published_configs_counts_the_real_model(name, cls, publi
 
 
 # ----------------------------------------------------------------- the train command
+@pytest.mark.slow
 @pytest.mark.parametrize("family", NEW, ids=NEW)
 def test_train_command_runs_and_its_checkpoint_rebuilds(tiny_model_dir, tmp_path, family):
     """``vlmagent train --env fetch --model DIR``: the same path as a hub id, one update."""

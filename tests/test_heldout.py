@@ -57,6 +57,7 @@ def test_starting_policy_is_the_zero_shot_policy(tiny_idefics_dir):
     assert not torch.allclose(trained.action_probs(obs), zero_shot, atol=1e-4)  # restored
 
 
+@pytest.mark.slow
 def test_final_vs_start_pairs_the_same_episodes_and_caches_the_baseline(tiny_idefics_dir,
                                                                           tmp_path):
     agent = vlm(tiny_idefics_dir)

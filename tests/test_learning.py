@@ -58,6 +58,7 @@ def optimizer_for(agent, config):
     return torch.optim.Adam(param_groups, eps=config.adam_eps), params
 
 
+@pytest.mark.slow
 def test_ppo_moves_probability_to_the_rewarded_action_of_a_bandit(tiny_idefics_dir):
     agent = vlm(tiny_idefics_dir)
     envs = make_vec_env(ENV, 2, **OPTIONS)
@@ -93,6 +94,7 @@ def test_update_time_log_probs_equal_rollout_time_log_probs(tiny_idefics_dir):
         assert torch.allclose(v, flat_v[inds], atol=1e-5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("value_input", ["last", "mean", "last+mean"])
 def test_value_head_fits_a_known_return_function(value_input):
     """The value head fits a return that is a function of the state, checked through the

@@ -44,6 +44,7 @@ IDEFICS_9B = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("family", TINY_FAMILIES, ids=TINY_FAMILIES)
 def test_tiny_models_load_through_the_model_dir_path(tiny_model_dir, family):
     lm = load_model(str(tiny_model_dir(family)))
@@ -198,6 +199,7 @@ def test_dry_run_on_a_config_only_directory(tmp_path, tiny_idefics_dir):
     assert report["weight_bytes"] == 4 * report["total_params"]  # fp32, nothing quantized
 
 
+@pytest.mark.slow
 def test_dry_run_idefics_9b_weight_bytes_follow_the_quantization(tmp_path):
     (tmp_path / "config.json").write_text(json.dumps(IDEFICS_9B))
     q4 = dry_run_report(VLMConfig(model=str(tmp_path), quantize="4bit", dtype="bf16"), 5)

@@ -13,6 +13,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_pretrain_quick_writes_a_loadable_model(tmp_path) -> None:
     out = tmp_path / "model"
     res = subprocess.run(
@@ -36,6 +37,7 @@ def test_pretrain_quick_writes_a_loadable_model(tmp_path) -> None:
     assert probs.shape == (1, 5) and abs(float(probs.sum()) - 1) < 1e-5
 
 
+@pytest.mark.slow
 def test_pretraining_is_seeded(tmp_path) -> None:
     from vlmagent.pretrain.train import PretrainConfig, pretrain
 
@@ -86,6 +88,7 @@ def test_action_samples_are_scored_as_the_agent_scores_them() -> None:
     assert abs(float(whole) - float(loss)) > 1e-3
 
 
+@pytest.mark.slow
 def test_a_second_stage_continues_from_a_model_dir(tmp_path) -> None:
     import torch
 

@@ -59,6 +59,7 @@ def test_a_second_writer_is_refused_while_the_first_holds_the_folder(tmp_path):
         resume(run)
 
 
+@pytest.mark.slow
 def test_a_torn_last_metrics_line_is_dropped_on_resume(tmp_path):
     ref = tmp_path / "ref"
     train(agent(), EMPTY, config(), ref, env_options=SMALL)
@@ -79,6 +80,7 @@ def test_only_a_torn_last_line_is_forgiven(tmp_path):
         truncate_jsonl(path, 1000)
 
 
+@pytest.mark.slow
 def test_a_signal_stops_at_the_next_update_with_that_update_saved(tmp_path):
     """SIGINT from outside (a timer thread, mid-rollout) does not abort the update in
     progress: the loop finishes it, saves it, and a resume matches an unstopped run."""
@@ -130,6 +132,7 @@ def test_a_non_finite_gradient_stops_training_before_it_reaches_the_weights(tmp_
     assert len(lines(run)) == 2
 
 
+@pytest.mark.slow
 def test_a_folder_stopped_before_its_first_checkpoint_resumes_from_step_0(tmp_path):
     """kill -9 after config.json, before any checkpoint: --resume starts the same run over
     (same settings, same initial weights), so it matches a run that was never stopped."""

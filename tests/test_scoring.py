@@ -80,6 +80,7 @@ def direct_loglik(lm, prompt_text: str, add_special: bool, action: str, image) -
     return float(sum(logp[i - 1, ids[0, i]] for i in range(t - n, t)))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("family", FAMILIES, ids=FAMILIES)
 def test_prefix_equals_full_equals_teacher_forcing(loaded, family):
     lm = loaded(family)
@@ -102,6 +103,7 @@ def test_prefix_equals_full_equals_teacher_forcing(loaded, family):
             assert abs(float(ref.log_likelihoods[b, a]) - want) < 1e-5, (b, action)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("family", FAMILIES, ids=FAMILIES)
 def test_value_inputs_agree_between_prefix_and_full_scoring(loaded, family):
     """``mean`` / ``last+mean`` value features: the packed prefix path equals the
@@ -188,6 +190,7 @@ def test_action_norms_divide_by_token_and_word_counts(loaded):
 LORA_FAMILIES = ["idefics", "llava", "qwen2_vl", "qwen2_5_vl", "qwen3_vl", "gemma3"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("family", LORA_FAMILIES, ids=LORA_FAMILIES)
 def test_lora_gradients_through_the_prefix_equal_the_full_path(tiny_model_dir, family):
     lm = load_model(str(tiny_model_dir(family)))

@@ -60,6 +60,7 @@ def params_of(agent):
     return torch.cat([p.detach().flatten() for p in agent.parameters()])
 
 
+@pytest.mark.slow
 def test_cnn_learns_empty_5x5(tmp_path):
     config = replace(preset("default", "cnn"), num_envs=4, num_steps=64, total_steps=8192,
                      lr=1e-3, value_lr=1e-3, seed=1, eval_every=4096, eval_episodes=10)
@@ -102,6 +103,7 @@ def test_outputs_of_a_run(tmp_path):
     assert torch.equal(rebuild_agent(run / "final").action_probs(obs), agent.action_probs(obs))
 
 
+@pytest.mark.slow
 def test_same_seed_same_run_other_seed_other_run(tmp_path):
     runs = []
     for name, seed in (("a", 3), ("b", 3), ("c", 4)):
@@ -332,6 +334,7 @@ DDP_SCRIPT = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_two_processes_keep_identical_parameters(tmp_path):
     script = tmp_path / "ddp_train.py"
     script.write_text(DDP_SCRIPT)

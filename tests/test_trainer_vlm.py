@@ -53,6 +53,7 @@ def metric_lines(run):
             for x in (run / "metrics.jsonl").read_text().splitlines()]
 
 
+@pytest.mark.slow
 def test_update_moves_lora_and_value_head_only_and_checkpoint_round_trips(tiny_idefics, tmp_path):
     agent = vlm_agent(tiny_idefics)
     groups = agent.trainable_groups()
@@ -82,6 +83,7 @@ def test_update_moves_lora_and_value_head_only_and_checkpoint_round_trips(tiny_i
     assert not torch.equal(probs_before, agent.action_probs(obs))
 
 
+@pytest.mark.slow
 def test_vlm_resume_after_ctrl_c_is_exact(tiny_idefics, tmp_path):
     cfg = config(num_steps=2, total_steps=8, num_minibatches=1)
     train(vlm_agent(tiny_idefics), ENV, cfg, tmp_path / "ref", env_options=OPTIONS)

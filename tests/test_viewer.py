@@ -166,6 +166,7 @@ def zeroshot_pages(tmp_path_factory):
     return root, out
 
 
+@pytest.mark.slow
 def test_vlm_page_matches_the_agent_on_the_recorded_observations(zeroshot_pages) -> None:
     from vlmagent.evaluate import EpisodeStats
 
@@ -381,6 +382,7 @@ def test_compare_html_holds_the_figure_tables_and_findings(zeroshot_pages, tmp_p
 # ---------------------------------------------------------------- in a real browser
 
 
+@pytest.mark.slow
 def test_the_page_in_headless_chromium(zeroshot_pages, tmp_path) -> None:
     from vlmagent.chromium import find_chromium
     from vlmagent.viewer import browse, image_is_blank, write_episode_report

@@ -64,6 +64,7 @@ def test_action_prompts_and_ablations(tiny_idefics_dir):
     assert custom[0].endswith("State: x<end_of_utterance>\nAssistant: I move forward.")
 
 
+@pytest.mark.slow
 def test_one_backward_trains_lora_and_value_head_only(tiny_idefics_dir):
     ag = agent(tiny_idefics_dir)
     groups = ag.trainable_groups()
@@ -94,6 +95,7 @@ def _perturb(ag: VLMAgent, seed: int = 1) -> None:
             p.add_(torch.randn(p.shape, generator=gen) * 0.05)
 
 
+@pytest.mark.slow
 def test_save_load_roundtrip_and_peft_compatibility(tiny_idefics_dir, tmp_path):
     from peft import PeftModel
 
@@ -137,7 +139,9 @@ def test_describe_has_everything_to_rebuild(tiny_idefics_dir):
     for key, value in dict(scoring="full", action_norm="token", lora_r=8, lora_alpha=16,
                            lora_dropout=0.0, lora_targets="language", use_image=True,
                            use_text=False, action_template="I {}.").items():
-        assert d[key] == value and d["config"][key] == value, key
+        assert d["config"][key] == value, key
+    # Each setting once: under "config", not repeated at the top level (issue 12).
+    assert not set(d) & set(d["config"]) - {"model"}
     rebuilt = VLMAgent.from_description(d)
     assert rebuilt.describe() == d
     with torch.no_grad():
@@ -168,6 +172,7 @@ def test_bad_config_values_are_user_errors(tiny_idefics_dir):
         agent(tiny_idefics_dir, lora_r=0)
 
 
+@pytest.mark.slow
 def test_4bit_on_cpu_keeps_lora_gradients_after_a_no_grad_rollout(tiny_idefics_dir):
     pytest.importorskip("bitsandbytes")
     ag = agent(tiny_idefics_dir, quantize="4bit", device="cpu")
