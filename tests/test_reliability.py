@@ -283,6 +283,7 @@ except VlmAgentError as exc:
 """
 
 
+@pytest.mark.slow
 def test_a_full_disk_is_one_line_and_keeps_the_last_good_checkpoint(tmp_path):
     """A file-size limit in a child process (EFBIG, as ENOSPC: a write that cannot
     complete) while it writes its checkpoints: one line, exit 2, and whatever checkpoint
@@ -310,6 +311,7 @@ def test_a_full_disk_is_one_line_and_keeps_the_last_good_checkpoint(tmp_path):
         rebuild_agent(ckpt)
 
 
+@pytest.mark.slow
 def test_another_process_holding_the_folder_blocks_a_writer_until_it_exits(tmp_path):
     """Two real processes: while one holds the run folder, a second writer is refused
     with the holder's pid; once the holder is killed (-9: no clean-up runs) the folder
