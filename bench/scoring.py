@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import ctypes
-import io
 import json
 import os
 import platform
@@ -58,21 +57,10 @@ def _reset_peak() -> int:
 
 
 def states_for(env_name: str, n: int, seed: int) -> dict:
-    from vlmagent.envs import make_env
+    from vlmagent.testing.observations import random_walk
 
-    env = make_env(env_name)
-    rng = np.random.default_rng(seed)
-    images, texts = [], []
-    with contextlib.redirect_stdout(io.StringIO()):  # BabyAI prints rejection sampling
-        obs, _ = env.reset(seed=seed)
-        while len(texts) < n:
-            images.append(obs["image"])
-            texts.append(obs["text"])
-            obs, _, term, trunc, _ = env.step(int(rng.integers(env.action_space.n)))
-            if term or trunc:
-                obs, _ = env.reset(seed=int(rng.integers(1 << 30)))
-    env.close()
-    return {"image": np.stack(images), "text": tuple(texts)}
+    obs = random_walk(env_name, n, seed)
+    return {"image": obs["image"], "text": tuple(obs["text"])}
 
 
 def measure(agent, obs: dict, backward: bool, reps: int) -> dict:

@@ -68,21 +68,9 @@ def run_check(name: str, fn, *args: Any) -> dict[str, Any]:
 
 
 def sample_obs(n: int = 4, seed: int = 0) -> dict[str, Any]:
-    import numpy as np
+    from vlmagent.testing.observations import random_walk
 
-    from vlmagent.envs import make_env
-
-    env = make_env(ENV)
-    images, texts = [], []
-    obs, _ = env.reset(seed=seed)
-    rng = np.random.default_rng(seed)
-    for _ in range(n):
-        images.append(obs["image"])
-        texts.append(obs["text"])
-        obs, _, term, trunc, _ = env.step(int(rng.integers(env.action_space.n)))
-        if term or trunc:
-            obs, _ = env.reset(seed=int(rng.integers(1 << 30)))
-    return {"image": np.stack(images), "text": texts}
+    return random_walk(ENV, n, seed)
 
 
 #: ``--device cpu`` runs the same checks in fp32 without 4-bit (to keep the script

@@ -70,3 +70,19 @@ def _default_sigint() -> None:
 def default_sigint():
     """The ``preexec_fn`` for subprocesses that a test stops with SIGINT (Ctrl-C)."""
     return _default_sigint
+
+
+@pytest.fixture(scope="module")
+def loaded(tiny_model_dir):
+    """``loaded(family) -> LoadedModel``: the tiny model of ``family`` loaded once per test
+    module (through :func:`vlmagent.models.loading.load_model`, as real models)."""
+    from vlmagent.models.loading import load_model
+
+    cache = {}
+
+    def get(family):
+        if family not in cache:
+            cache[family] = load_model(str(tiny_model_dir(family)))
+        return cache[family]
+
+    return get

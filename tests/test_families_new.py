@@ -33,18 +33,6 @@ TEXT = "My mission is: get a yellow key.\nI see:\n- a red key 1 step ahead of me
 ACTIONS = ["move forward", "pick up the yellow key, then move left twice"]
 
 
-@pytest.fixture(scope="module")
-def loaded(tiny_model_dir):
-    cache = {}
-
-    def get(family):
-        if family not in cache:
-            cache[family] = load_model(str(tiny_model_dir(family)))
-        return cache[family]
-
-    return get
-
-
 def image(seed: int = 0):
     from PIL import Image
 

@@ -14,13 +14,13 @@ from __future__ import annotations
 import json
 import shutil
 
-import numpy as np
 import pytest
 import torch
 
 from vlmagent.agents.vlm import VLMAgent, VLMConfig, dry_run_report
 from vlmagent.envs import action_names, make_env
 from vlmagent.models.memory import ACTIVATION_KEYS, peak_train_bytes, saved_for_backward
+from vlmagent.testing.observations import random_walk
 
 ENV = "fetch"
 #: How far the activation estimate may be from the measurement, either way.
@@ -29,18 +29,7 @@ FACTOR = 2.0
 
 def _minibatch(n: int, seed: int = 0) -> dict:
     """``n`` observations of a short random walk (different prompts, as a real minibatch)."""
-    env = make_env(ENV)
-    obs, _ = env.reset(seed=seed)
-    rng = np.random.default_rng(seed)
-    images, texts = [], []
-    for _ in range(n):
-        images.append(obs["image"])
-        texts.append(obs["text"])
-        obs, _, term, trunc, _ = env.step(int(rng.integers(env.action_space.n)))
-        if term or trunc:
-            obs, _ = env.reset(seed=int(rng.integers(1 << 30)))
-    env.close()
-    return {"image": np.stack(images), "text": texts}
+    return random_walk(ENV, n, seed)
 
 
 def _agent(model_dir, **options) -> tuple[VLMAgent, VLMConfig]:

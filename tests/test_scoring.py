@@ -32,18 +32,6 @@ def images(seed: int = 0, n: int = 2) -> np.ndarray:
     return np.random.RandomState(seed).randint(0, 256, (n, 40, 40, 3), dtype=np.uint8)
 
 
-@pytest.fixture(scope="module")
-def loaded(tiny_model_dir):
-    cache = {}
-
-    def get(family):
-        if family not in cache:
-            cache[family] = load_model(str(tiny_model_dir(family)))
-        return cache[family]
-
-    return get
-
-
 def scorer(lm, mode="prefix", norm="sum", value_input="last", **prompt_kw) -> ActionScorer:
     pb = PromptBuilder(lm.processor, lm.family, **prompt_kw)
     return ActionScorer(lm.model, lm.processor, lm.family, pb, mode=mode, action_norm=norm,
