@@ -352,9 +352,9 @@ class ActionScorer:
 
     @property
     def hidden_size(self) -> int:
-        cfg = self.hf_model.config
-        text_cfg = getattr(cfg, "text_config", None) or cfg
-        return int(text_cfg.hidden_size)
+        from vlmagent.models.families import text_hidden_size
+
+        return text_hidden_size(self.hf_model.config)
 
     @property
     def value_size(self) -> int:
@@ -739,7 +739,9 @@ class ActionScorer:
 
     def _text_config(self) -> Any:
         cfg = self.hf_model.config
-        return cfg.get_text_config() if hasattr(cfg, "get_text_config") else cfg
+        from vlmagent.models.families import text_config
+
+        return text_config(cfg)
 
     def _pad_id(self) -> int:
         pid = self.tokenizer.pad_token_id

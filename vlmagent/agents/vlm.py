@@ -320,10 +320,11 @@ def dry_run_report(cfg: VLMConfig, num_actions: int, *, env: str = "fetch",
                                 dropout=cfg.lora_dropout, targets=cfg.lora_targets)
         lora = count_lora_parameters(peft_model)
         lora_tensors = len(lora_parameters(peft_model))
-    text_cfg = config.get_text_config() if hasattr(config, "get_text_config") else config
+    from vlmagent.models.families import text_config, text_hidden_size
     from vlmagent.scoring import value_input_size
 
-    hidden = int(text_cfg.hidden_size)
+    text_cfg = text_config(config)
+    hidden = text_hidden_size(config)
     value = value_head_parameters(value_input_size(hidden, cfg.value_input))
     if minibatch_size is None:
         ppo = preset("default", "vlm")

@@ -21,6 +21,7 @@ applying it.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 from vlmagent.errors import VlmAgentError
 
@@ -136,3 +137,14 @@ def get_family(name: str) -> Family:
     if name not in FAMILIES:
         return family_for_model_type(name)
     return FAMILIES[name]
+
+
+def text_config(config: Any) -> Any:
+    """The language model's config of a (vision-)language model config (itself for a
+    text-only model or one without sub-configs, such as Idefics v1)."""
+    return config.get_text_config() if hasattr(config, "get_text_config") else config
+
+
+def text_hidden_size(config: Any) -> int:
+    """The language model's hidden size: the value head's input width (per token)."""
+    return int(text_config(config).hidden_size)

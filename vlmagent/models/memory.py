@@ -97,8 +97,7 @@ class RowTokens:
         return [self.prefix + c for c in self.continuations]
 
 
-def _text_config(config: Any) -> Any:
-    return config.get_text_config() if hasattr(config, "get_text_config") else config
+from vlmagent.models.families import text_config as _text_config  # noqa: E402
 
 
 def _vision_config(config: Any) -> Any:
