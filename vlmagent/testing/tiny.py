@@ -100,11 +100,9 @@ _LLAVA_STYLE_TEMPLATE = (
     "{% endfor %}{% endif %} {% endfor %}"
     "{% if add_generation_prompt %}ASSISTANT:{% endif %}"
 )
-# Qwen2-VL / Qwen2.5-VL: default system turn, image as <|vision_start|><|image_pad|>...
-_QWEN2_VL_STYLE_TEMPLATE = (
-    "{% for message in messages %}"
-    "{% if loop.first and message['role'] != 'system' %}"
-    "<|im_start|>system\nYou are a helpful assistant.<|im_end|>\n{% endif %}"
+# Qwen-VL turns: <|im_start|>role ... <|im_end|>, the image as
+# <|vision_start|><|image_pad|><|vision_end|>.
+_QWEN_VL_TURN = (
     "<|im_start|>{{ message['role'] }}\n"
     "{% if message['content'] is string %}{{ message['content'] }}{% else %}"
     "{% for part in message['content'] %}"
@@ -113,16 +111,15 @@ _QWEN2_VL_STYLE_TEMPLATE = (
     "{% endfor %}{% endif %}<|im_end|>\n{% endfor %}"
     "{% if add_generation_prompt %}<|im_start|>assistant\n{% endif %}"
 )
-# Qwen3-VL: the same turns without the default system turn.
-_QWEN3_VL_STYLE_TEMPLATE = (
-    "{% for message in messages %}<|im_start|>{{ message['role'] }}\n"
-    "{% if message['content'] is string %}{{ message['content'] }}{% else %}"
-    "{% for part in message['content'] %}"
-    "{% if part['type'] == 'image' %}<|vision_start|><|image_pad|><|vision_end|>"
-    "{% elif part['type'] == 'text' %}{{ part['text'] }}{% endif %}"
-    "{% endfor %}{% endif %}<|im_end|>\n{% endfor %}"
-    "{% if add_generation_prompt %}<|im_start|>assistant\n{% endif %}"
+# Qwen2-VL / Qwen2.5-VL: a default system turn first.
+_QWEN2_VL_STYLE_TEMPLATE = (
+    "{% for message in messages %}"
+    "{% if loop.first and message['role'] != 'system' %}"
+    "<|im_start|>system\nYou are a helpful assistant.<|im_end|>\n{% endif %}"
+    + _QWEN_VL_TURN
 )
+# Qwen3-VL: the same turns without the default system turn.
+_QWEN3_VL_STYLE_TEMPLATE = "{% for message in messages %}" + _QWEN_VL_TURN
 _GEMMA3_STYLE_TEMPLATE = (
     "{{ bos_token }}{% for message in messages %}"
     "<start_of_turn>{{ 'model' if message['role'] == 'assistant' else message['role'] }}\n"
