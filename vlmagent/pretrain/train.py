@@ -59,8 +59,15 @@ class PretrainConfig:
     """Attention heads."""
     intermediate: int = 512
     """MLP width."""
-    vocab_size: int = 2048
-    """BPE vocabulary size (special tokens included)."""
+    vocab_size: int = 4096
+    """Largest BPE vocabulary (special tokens included); training stops earlier when no
+    merge is left."""
+    tokenizer_split: str = "phrases"
+    """How the tokenizer cuts text before merging: ``words`` (a token never crosses a
+    space) or ``phrases`` (merges cross spaces inside a phrase; about half the tokens per
+    state); see :data:`vlmagent.testing.tiny.TOKENIZER_SPLITS`."""
+    tokenizer_min_frequency: int = 10
+    """The fewest corpus occurrences a BPE merge needs (rare phrases stay split)."""
     image_size: int = 32
     """Side of the model's input image (the processor shrinks env frames to this)."""
     patch_size: int = 8
@@ -90,7 +97,8 @@ def build_processor_and_model(cfg: PretrainConfig, tokenizer_texts: list[str]) -
     size = TinySize(hidden=cfg.hidden, layers=cfg.layers, heads=cfg.heads,
                     intermediate=cfg.intermediate, vocab_size=cfg.vocab_size)
     tok = build_tokenizer(cfg.vocab_size, image_specials("idefics"), seed=cfg.seed,
-                          texts=tokenizer_texts)
+                          texts=tokenizer_texts, split=cfg.tokenizer_split,
+                          min_frequency=cfg.tokenizer_min_frequency)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed)
         model, processor = build_idefics(size, tok, cfg.image_size, cfg.patch_size)
@@ -255,8 +263,15 @@ def pretrain(
     out_dir.mkdir(parents=True, exist_ok=True)
     model.save_pretrained(out_dir)
     processor.save_pretrained(out_dir)
+    from vlmagent.provenance import provenance
+
     summary = {
         "config": asdict(cfg),
+        "corpus": asdict(corpus_cfg),
+        "tokenizer": {"split": cfg.tokenizer_split, "vocab_size_cap": cfg.vocab_size,
+                      "min_frequency": cfg.tokenizer_min_frequency,
+                      "vocab_size": len(processor.tokenizer)},
+        "provenance": provenance(),
         "parameters": n_params,
         "corpus_seconds": round(t_corpus, 1),
         "train_seconds": round(time.perf_counter() - t1, 1),

@@ -35,6 +35,7 @@ __all__ = [
     "QWEN_FAMILIES",
     "SIZES",
     "TINY_FAMILIES",
+    "TOKENIZER_SPLITS",
     "TinySize",
     "build_gemma3",
     "build_idefics",
@@ -213,17 +214,47 @@ def image_specials(family: str) -> list[str]:
     return extra
 
 
+#: How :func:`build_tokenizer` cuts text into the chunks BPE merges within.
+#: ``words``: GPT-2's rule (a token never crosses a space; on the gridworld corpus, whose
+#: vocabulary is a few hundred words, BPE runs out of merges at ~560 entries, one per
+#: word). ``phrases``: chunks end at newlines and punctuation (``.,:!?``), a number is a
+#: chunk of its own (with its leading space), and a chunk starts before `` a `` / `` an ``,
+#: so merges may cross spaces inside a phrase: `` a yellow ball``, `` 2``,
+#: `` steps behind me to the right``. One object phrase is then one token, the same in
+#: the mission and in the ``I see:`` list, and a state prompt has about half the tokens.
+TOKENIZER_SPLITS = ("words", "phrases")
+
+
+def _pre_tokenizer(split: str):
+    from tokenizers import Regex, pre_tokenizers
+
+    if split == "words":
+        return pre_tokenizers.ByteLevel(add_prefix_space=False)
+    if split == "phrases":
+        return pre_tokenizers.Sequence([
+            pre_tokenizers.Split(Regex(r"\n|[.,:!?]"), "isolated"),
+            pre_tokenizers.Split(Regex(r" ?[0-9]+"), "isolated"),
+            pre_tokenizers.Split(Regex(r" (?=(?:a|an) )"), "merged_with_next"),
+            pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False),
+        ])
+    raise VlmAgentError(f"unknown tokenizer split {split!r}; choose {', '.join(TOKENIZER_SPLITS)}")
+
+
 def build_tokenizer(
     vocab_size: int = 1024,
     extra_specials: list[str] | None = None,
     seed: int = 0,
     texts: list[str] | None = None,
     named_specials: dict[str, str] | None = None,
+    split: str = "words",
+    min_frequency: int = 0,
 ):
     """A byte-level BPE ``PreTrainedTokenizerFast`` trained on ``texts`` (default:
     :func:`description_corpus`). ``named_specials`` become tokenizer attributes
     (``{"boi_token": "<start_of_image>"}`` -> ``tok.boi_token``, ``tok.boi_token_id``),
-    saved with it; their tokens must be in ``extra_specials``.
+    saved with it; their tokens must be in ``extra_specials``. ``split`` is how text is
+    cut before merging (:data:`TOKENIZER_SPLITS`); ``min_frequency`` is the fewest
+    occurrences a merge needs.
 
     Byte-level, so any text (including characters the corpus never saw) is encodable;
     fast, so ``return_offsets_mapping`` works for scoring.
@@ -233,7 +264,7 @@ def build_tokenizer(
 
     extra = list(extra_specials or [])
     tok = Tokenizer(models.BPE())
-    tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
+    tok.pre_tokenizer = _pre_tokenizer(split)
     tok.decoder = decoders.ByteLevel()
     # Untrimmed offsets: a token's span includes its leading space, which scoring's
     # overlap test handles either way.
@@ -242,6 +273,7 @@ def build_tokenizer(
         vocab_size=vocab_size,
         special_tokens=_BASE_SPECIALS + extra,
         initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
+        min_frequency=min_frequency,
         show_progress=False,
     )
     tok.train_from_iterator(description_corpus(seed=seed) if texts is None else texts, trainer)
