@@ -9,6 +9,10 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("MPLBACKEND", "Agg")
 # Cached baseline evaluations (vlmagent.heldout) go to a fresh folder, not ~/.cache.
 os.environ.setdefault("VLMAGENT_CACHE_DIR", tempfile.mkdtemp(prefix="vlmagent-cache-"))
+# Torch's own thread count, never adapted to the load (vlmagent.threads): the exact-resume
+# tests compare runs bit for bit, which a count changed mid-run would break on a busy
+# machine. tests/test_threads.py sets the adaptive mode where it tests it.
+os.environ.setdefault("VLMAGENT_THREADS", "torch")
 
 
 # --- tiny local models (vlmagent.testing.tiny), built once per session -------------

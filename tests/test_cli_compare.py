@@ -15,6 +15,7 @@ from PIL import Image
 from typer.testing import CliRunner
 
 from vlmagent.cli import app
+from vlmagent.ppo.trainer import TIMING_KEYS
 
 runner = CliRunner()
 
@@ -25,7 +26,7 @@ def invoke(*args):
 
 def metric_lines(run) -> list[dict]:
     rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
-    return [{k: v for k, v in r.items() if k != "sps"} for r in rows]
+    return [{k: v for k, v in r.items() if k not in TIMING_KEYS} for r in rows]
 
 
 @pytest.mark.slow

@@ -15,6 +15,7 @@ from PIL import Image
 from typer.testing import CliRunner
 
 from vlmagent.cli import app
+from vlmagent.ppo.trainer import TIMING_KEYS
 
 runner = CliRunner()
 SMALL = ["--image-size", "48", "--num-envs", "2", "--num-steps", "16"]
@@ -130,7 +131,7 @@ def test_resume_extends_a_run_like_an_uninterrupted_one(tiny_idefics_dir, tmp_pa
 
     def lines(run: Path) -> list[dict]:
         rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
-        return [{k: v for k, v in r.items() if k != "sps"} for r in rows]
+        return [{k: v for k, v in r.items() if k not in TIMING_KEYS} for r in rows]
 
     assert lines(tmp_path / "a") == lines(tmp_path / "b")
     assert len(lines(tmp_path / "a")) == 3

@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from vlmagent import threads
+
 #: First evaluation seed; far above any training seed.
 EVAL_SEED_BASE = 10_000_000
 
@@ -164,8 +166,19 @@ def evaluate(
     states per call; results are reported in seed order regardless. ``on_episode(done,
     return, length)`` is called as episodes finish (for progress bars). The first
     ``record`` episodes are kept step by step in the result's ``records`` (the same actions:
-    the probabilities come from the same forward, :meth:`Agent.inspect`).
+    the probabilities come from the same forward, :meth:`Agent.inspect`). The torch
+    thread count follows the machine's load meanwhile (:mod:`vlmagent.threads`).
     """
+    with threads.adaptive():
+        return _evaluate(agent, env_name, episodes=episodes, seed=seed, greedy=greedy,
+                         env_options=env_options, num_envs=num_envs, on_episode=on_episode,
+                         record=record)
+
+
+def _evaluate(agent: Any, env_name: str, *, episodes: int, seed: int, greedy: bool,
+              env_options: dict[str, Any] | None, num_envs: int,
+              on_episode: Callable[[int, float, int], None] | None, record: int
+              ) -> EpisodeStats:
     import torch
 
     from vlmagent.envs import make_env
@@ -188,6 +201,7 @@ def evaluate(
 
     slots: list[dict[str, Any] | None] = [start(k) for k in range(len(envs))]
     while any(s is not None for s in slots):
+        threads.adapt()
         active = [k for k, s in enumerate(slots) if s is not None]
         batch = {
             "image": np.stack([slots[k]["obs"]["image"] for k in active]),

@@ -27,6 +27,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from vlmagent import threads
 from vlmagent.agents.base import Agent, Obs
 from vlmagent.errors import VlmAgentError
 from vlmagent.ppo.gae import valid_mask
@@ -218,6 +219,7 @@ def collect_rollout(agent: Agent, runner: EnvRunner, num_steps: int) -> Rollout:
     episodes: list[Episode] = []
     all_logprobs: list[torch.Tensor] = []
     for step in range(num_steps):
+        threads.adapt()
         obs = runner.next_obs
         obs_steps.append(obs)
         action, logprob, value, action_logprobs = agent.act_full(obs)

@@ -68,7 +68,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from vlmagent import __version__
+from vlmagent import __version__, threads
 from vlmagent.agents.base import Agent
 from vlmagent.checkpoint import agent_from_description, latest_checkpoint, rebuild_agent
 from vlmagent.errors import VlmAgentError
@@ -93,8 +93,9 @@ from vlmagent.ppo.runio import (
     clean_stale_temporaries,
 )
 
-#: metrics.jsonl keys that depend on wall-clock time (differ between identical runs).
-TIMING_KEYS = ("sps",)
+#: metrics.jsonl keys that depend on wall-clock time or on the machine's load (differ
+#: between identical runs): steps/s, and the torch thread count (:mod:`vlmagent.threads`).
+TIMING_KEYS = ("sps", "threads")
 #: Episodes of the closing held-out evaluation that ``train --html`` shows step by step.
 HTML_EPISODES = 5
 #: TensorBoard tags, CleanRL's names.
@@ -322,6 +323,7 @@ def ppo_update(
             if optimizer is not None:
                 optimizer.zero_grad(set_to_none=True)
             for mb_inds in group:
+                threads.adapt()
                 n = len(mb_inds)
                 kl = torch.zeros((), device=device)
                 if n:
@@ -643,7 +645,27 @@ def train_loop(
     resume_state: dict[str, Any] | None = None,
     html: Path | None = None,
 ) -> TrainResult:
-    """The loop behind :func:`train` and :func:`resume`."""
+    """The loop behind :func:`train` and :func:`resume`; the torch thread count follows
+    the machine's load while it runs (:func:`vlmagent.threads.adaptive`)."""
+    with threads.adaptive():
+        return _train_loop(agent, env_name, config, out_dir, env_options=env_options,
+                           on_update=on_update, tensorboard=tensorboard,
+                           accelerator=accelerator, resume_state=resume_state, html=html)
+
+
+def _train_loop(
+    agent: Agent,
+    env_name: str,
+    config: PPOConfig,
+    out_dir: Path,
+    *,
+    env_options: dict[str, Any],
+    on_update: Callable[[dict[str, Any]], None] | None,
+    tensorboard: bool,
+    accelerator: Any,
+    resume_state: dict[str, Any] | None,
+    html: Path | None,
+) -> TrainResult:
     if html is not None:
         from vlmagent.viewer import check_html_path
 
@@ -723,6 +745,7 @@ def train_loop(
                     "lr": lr_now,
                     "value_lr": value_lr_now,
                     "sps": int((counters["global_step"] - start_step) / elapsed),
+                    "threads": torch.get_num_threads(),
                 })
                 log.metrics(last_metrics)
                 step = counters["global_step"]

@@ -28,7 +28,9 @@ from typing import Any
 
 import numpy as np
 
+from vlmagent import threads
 from vlmagent.errors import VlmAgentError
+from vlmagent.provenance import provenance
 
 
 @dataclass
@@ -239,9 +241,40 @@ def pretrain(
 
     rng = np.random.default_rng(cfg.seed)
     model.train()
-    history, window = [], []
     t1 = time.perf_counter()
+    with threads.adaptive():
+        history = _train_steps(cfg, model, opt, lr_at, rng, data, scorer, action_scorer, log, t1)
+    model.eval()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    model.save_pretrained(out_dir)
+    processor.save_pretrained(out_dir)
+    summary = {
+        "config": asdict(cfg),
+        "corpus": asdict(corpus_cfg),
+        "tokenizer": {"split": cfg.tokenizer_split, "vocab_size_cap": cfg.vocab_size,
+                      "min_frequency": cfg.tokenizer_min_frequency,
+                      "vocab_size": len(processor.tokenizer)},
+        "provenance": provenance(),
+        "parameters": n_params,
+        "corpus_seconds": round(t_corpus, 1),
+        "train_seconds": round(time.perf_counter() - t1, 1),
+        "history": history,
+        "final_loss": history[-1]["loss"] if history else None,
+    }
+    (out_dir / "pretrain.json").write_text(json.dumps(summary, indent=1) + "\n")
+    return summary
+
+
+def _train_steps(cfg: PretrainConfig, model: Any, opt: Any, lr_at: Callable[[int], float],
+                 rng: np.random.Generator, data: _Batches, scorer: Any, action_scorer: Any,
+                 log: Callable[[str], None], t1: float) -> list[dict[str, Any]]:
+    """The optimizer steps; returns the loss history."""
+    import torch
+
+    history, window = [], []
     for step in range(cfg.steps):
+        threads.adapt()
         idx = rng.integers(0, len(data), size=cfg.batch_size)
         for g in opt.param_groups:
             g["lr"] = lr_at(step)
@@ -258,25 +291,4 @@ def pretrain(
             rate = (step + 1) / (time.perf_counter() - t1)
             log(f"step {step + 1}/{cfg.steps} loss {mean:.4f} ({rate:.2f} steps/s)")
             window = []
-    model.eval()
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    model.save_pretrained(out_dir)
-    processor.save_pretrained(out_dir)
-    from vlmagent.provenance import provenance
-
-    summary = {
-        "config": asdict(cfg),
-        "corpus": asdict(corpus_cfg),
-        "tokenizer": {"split": cfg.tokenizer_split, "vocab_size_cap": cfg.vocab_size,
-                      "min_frequency": cfg.tokenizer_min_frequency,
-                      "vocab_size": len(processor.tokenizer)},
-        "provenance": provenance(),
-        "parameters": n_params,
-        "corpus_seconds": round(t_corpus, 1),
-        "train_seconds": round(time.perf_counter() - t1, 1),
-        "history": history,
-        "final_loss": history[-1]["loss"] if history else None,
-    }
-    (out_dir / "pretrain.json").write_text(json.dumps(summary, indent=1) + "\n")
-    return summary
+    return history
