@@ -83,6 +83,19 @@ _TEXT_KEYS = ("input_ids", "attention_mask", "token_type_ids", "mm_token_type_id
 
 
 @dataclass
+class LowerState:
+    """What the frozen layers below the adapters make of one state's packed row
+    (:class:`vlmagent.models.layers.FrozenLowerLayers`): a pure function of the state,
+    kept on the CPU and reused by later forwards of the same state."""
+
+    #: (L, H) the hidden state entering the first adapted layer, one row per token.
+    hidden: torch.Tensor
+    #: (S, D) Idefics v1: the image features its cross-attention reads (the vision tower
+    #: and resampler are frozen too); None for the other families.
+    image_features: torch.Tensor | None = None
+
+
+@dataclass
 class EncodedStates:
     """Token ids and image inputs of B states x A action prompts (no tensors on device)."""
 
@@ -99,6 +112,13 @@ class EncodedStates:
     image_inputs: dict[str, torch.Tensor] | None
     #: (B, A) Idefics v1 only: 1 where a token may attend to the image.
     image_masks: list[list[list[int]]] | None = None
+    #: (B,) per state, what the frozen lower layers gave its packed row
+    #: (:class:`LowerState`), kept from an earlier forward; None where not computed yet.
+    lower: list[LowerState | None] | None = None
+
+    def lower_states(self) -> list[LowerState | None]:
+        """:attr:`lower`, one entry per state (None where unknown)."""
+        return list(self.lower) if self.lower is not None else [None] * self.batch_size
 
     @property
     def batch_size(self) -> int:
@@ -117,6 +137,7 @@ class EncodedStates:
             [self.seqs[b]], [self.act_start[b]], [self.act_end[b]], [self.value_pos[b]],
             [self.n_words[b]], images,
             None if self.image_masks is None else [self.image_masks[b]],
+            [self.lower_states()[b]],
         )
 
 
@@ -136,6 +157,22 @@ class ScoreOutput:
     value_hidden: torch.Tensor
     #: (B, A) number of action tokens scored.
     num_tokens: torch.Tensor
+    #: (B,) the states' :class:`LowerState` when the scorer keeps them (else None).
+    lower: list[LowerState] | None = None
+
+
+@dataclass
+class _Packed:
+    """B states' packed rows (:meth:`ActionScorer._pack`), on the CPU."""
+
+    rows: list[list[int]]
+    plen: list[int]
+    ids: torch.Tensor  # (B, L)
+    pos: torch.Tensor  # (B, L) positions, restarting at the prefix length per action
+    segment: torch.Tensor  # (B, L) -2 prefix, a on action a's continuation, -1 padding
+    rope_pos: torch.Tensor  # (B, L), or (3, B, L) for M-RoPE
+    targets: torch.Tensor  # (4, N) per scored token: state, source position, target, row
+    has_images: bool
 
 
 def merge_encoded(parts: Sequence[EncodedStates]) -> EncodedStates:
@@ -162,6 +199,7 @@ def merge_encoded(parts: Sequence[EncodedStates]) -> EncodedStates:
         n_words=[row for p in parts for row in p.n_words],
         image_inputs=images,
         image_masks=masks,
+        lower=[x for p in parts for x in p.lower_states()],
     )
 
 
@@ -299,6 +337,7 @@ class ActionScorer:
         mode: str = "prefix",
         action_norm: str = "sum",
         value_input: str = "last",
+        keep_lower: bool = False,
     ) -> None:
         if value_input not in VALUE_INPUTS:
             raise VlmAgentError(
@@ -320,6 +359,16 @@ class ActionScorer:
         self.value_input = value_input
         if mode == "prefix":
             self._check_prefix_attention()
+        #: Set when the layers below the adapters are frozen and ``keep_lower`` asks to
+        #: keep their output per state (prefix scoring only; see :meth:`_score_prefix`).
+        self.frozen_lower: Any = None
+        if keep_lower and mode == "prefix":
+            from vlmagent.models.layers import FrozenLowerLayers, adapter_start, decoder_layers
+
+            layers = decoder_layers(self.hf_model)
+            start = adapter_start(self.hf_model, layers)
+            if start > 0:
+                self.frozen_lower = FrozenLowerLayers(self.hf_model, layers, start)
 
     def _check_prefix_attention(self) -> None:
         """Refuse the packed prefix path on an attention kernel that cannot take its 4D
@@ -491,7 +540,7 @@ class ActionScorer:
         """Idefics v1 image features once per state: (kwarg name, (B, S, D))."""
         dec = self._decoder()
         cfg = self.hf_model.config
-        key = "perceiver_embeddings" if cfg.use_resampler else "image_encoder_embeddings"
+        key = self._idefics_feature_key()
         if pixel_values is None:
             # No image: one zero feature that no token may attend to (gate = 0).
             return key, torch.zeros(batch, 1, cfg.vision_config.embed_dim,
@@ -501,6 +550,11 @@ class ActionScorer:
         if cfg.use_resampler:
             feats = dec.perceiver_resampler(feats)
         return key, feats  # (B, S, D): one image per state
+
+    def _idefics_feature_key(self) -> str:
+        """The forward keyword of Idefics v1's precomputed image features."""
+        return ("perceiver_embeddings" if self.hf_model.config.use_resampler
+                else "image_encoder_embeddings")
 
     def _model_images(self, images: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Image inputs as the model's forward takes them, on its device."""
@@ -605,13 +659,73 @@ class ActionScorer:
     def _score_prefix(self, enc: EncodedStates) -> ScoreOutput:
         self._check_prefix_attention()  # also when ``mode`` was switched after __init__
         dev = self._device
+        packed = self._pack(enc)
+        mask = self._packed_mask(packed)
+        lower = None
+        if self.frozen_lower is None:
+            extra = self._prefix_extras(enc, packed)
+            hidden = self._run(packed.ids.to(dev), mask, packed.rope_pos.to(dev),
+                               extra).last_hidden_state
+        else:
+            # The layers below the adapters are frozen: their output for each state is
+            # computed once (kept with its encoding) and the forward starts above them.
+            lower = self._lower_states(enc, packed, mask)
+            start = torch.zeros(packed.ids.shape[0], packed.ids.shape[1],
+                                lower[0].hidden.shape[-1], dtype=self._dtype, device=dev)
+            for b, st in enumerate(lower):
+                start[b, :st.hidden.shape[0]] = st.hidden.to(dev)
+            feats = None
+            if self.family.name == "idefics" and enc.image_inputs is not None:
+                feats = torch.stack([st.image_features for st in lower]).to(dev, self._dtype)
+            extra = self._prefix_extras(enc, packed, image_features=feats)
+            with self.frozen_lower.replay(start):
+                hidden = self._run(packed.ids.to(dev), mask, packed.rope_pos.to(dev),
+                                   extra).last_hidden_state
+        value_h = self._value_features(hidden, enc.value_pos)  # (B, H) or (B, 2H)
+        tb, tsrc, tp, trow = packed.targets.to(dev)  # (4, N): one copy
+        lp = self._token_logprobs(hidden[tb, tsrc], packed.ids.to(dev)[tb, tp])  # (N,)
+        b_count, a_count = enc.batch_size, enc.num_actions
+        sums = torch.zeros(b_count * a_count, device=dev, dtype=lp.dtype).index_add(0, trow, lp)
+        out = self._finish(sums.view(b_count, a_count), enc, value_h)
+        out.lower = lower
+        return out
+
+    def _lower_states(self, enc: EncodedStates, packed: _Packed, mask: Any
+                      ) -> list[LowerState]:
+        """Every state's :class:`LowerState`: those ``enc`` carries, the others computed
+        by a forward of just their rows that stops below the first adapted layer."""
+        known = enc.lower_states()
+        missing = [b for b, st in enumerate(known) if st is None]
+        if not missing:
+            return known  # type: ignore[return-value]
+        sub = enc if len(missing) == enc.batch_size else merge_encoded(
+            [enc.select(b) for b in missing])
+        sub_packed = packed if sub is enc else self._pack(sub)
+        sub_mask = mask if sub is enc else self._packed_mask(sub_packed)
+        dev = self._device
+        with torch.no_grad(), self.frozen_lower.capture_only() as kept:
+            extra = self._prefix_extras(sub, sub_packed)
+            self._run(sub_packed.ids.to(dev), sub_mask, sub_packed.rope_pos.to(dev), extra)
+        hidden = kept[0]  # (B', L', H)
+        feats = None
+        if self.family.name == "idefics" and sub.image_inputs is not None:
+            key = next(k for k in ("perceiver_embeddings", "image_encoder_embeddings")
+                       if k in extra)
+            feats = extra[key]  # (B', S, D)
+        for j, b in enumerate(missing):
+            n = len(sub_packed.rows[j])
+            known[b] = LowerState(
+                hidden[j, :n].to("cpu", copy=True),
+                None if feats is None else feats[j].to("cpu", copy=True))
+        return known  # type: ignore[return-value]
+
+    def _pack(self, enc: EncodedStates) -> _Packed:
+        """The packed rows of ``enc``: one per state, [prefix | continuation of action 0 |
+        ... of action A-1 | pad]. ``segment`` is -2 on the prefix, the action's index on
+        its continuation, -1 on padding; explicit positions restart at the prefix length
+        for every action."""
         b_count, a_count = enc.batch_size, enc.num_actions
         plen = [shared_prefix_length(enc, b) for b in range(b_count)]
-
-        # One row per state: [prefix | continuation of action 0 | ... of action A-1 | pad].
-        # ``segment`` is -2 on the prefix, the action's index on its continuation, -1 on
-        # padding. A token may attend to an earlier token of its own segment or to the
-        # prefix; explicit positions restart at the prefix length for every action.
         rows = [enc.seqs[b][0][:plen[b]] + [t for a in range(a_count)
                                             for t in enc.seqs[b][a][plen[b]:]]
                 for b in range(b_count)]
@@ -638,29 +752,29 @@ class ActionScorer:
                     tgt_src.append(o + k - 1 if k > 0 else p - 1)
                     tgt_row.append(b * a_count + a)
                 o += n
-        # The (B, L, L) mask is built where the model runs: only the (B, L) rows cross
-        # from the host, not B * L^2 mask entries per call.
-        ids_d, seg_d = ids.to(dev), segment.to(dev)
+        rope_pos = pos
+        if self.family.mrope and enc.image_inputs is not None:
+            rope_pos = self._mrope_positions(ids, pos, segment, plen, enc.image_inputs)
+        targets = torch.tensor([tgt_b, tgt_src, tgt_p, tgt_row])  # (4, N)
+        return _Packed(rows, plen, ids, pos, segment, rope_pos, targets,
+                       enc.image_inputs is not None)
+
+    def _packed_mask(self, packed: _Packed) -> Any:
+        """The tree-attention mask of packed rows: a token may attend to an earlier token of
+        its own segment or to the prefix. The (B, L, L) mask is built where the model runs:
+        only the (B, L) rows cross from the host, not B * L^2 mask entries per call."""
+        dev = self._device
+        lmax = packed.ids.shape[1]
+        ids_d, seg_d = packed.ids.to(dev), packed.segment.to(dev)
         query, key = seg_d[:, :, None], seg_d[:, None, :]
         causal = torch.ones(lmax, lmax, dtype=torch.bool, device=dev).tril()
         sees_prefix = (key == -2) & (query != -1)
         same_action = (key == query) & (query >= 0)
         allowed = causal & (sees_prefix | same_action)  # (B, L, L)
-        if self.family.bidirectional_image and enc.image_inputs is not None:
+        if self.family.bidirectional_image and packed.has_images:
             allowed |= self._same_image(ids_d)
         allowed |= torch.eye(lmax, dtype=torch.bool, device=dev)  # padding sees itself (no NaN)
-        mask = self._layer_masks(allowed, pos.to(dev))
-
-        extra = self._prefix_extras(enc, rows, plen, lmax)
-        rope_pos = pos
-        if self.family.mrope and enc.image_inputs is not None:
-            rope_pos = self._mrope_positions(ids, pos, segment, plen, enc.image_inputs)
-        hidden = self._run(ids_d, mask, rope_pos.to(dev), extra).last_hidden_state
-        value_h = self._value_features(hidden, enc.value_pos)  # (B, H) or (B, 2H)
-        tb, tsrc, tp, trow = torch.tensor([tgt_b, tgt_src, tgt_p, tgt_row], device=dev)  # 1 copy
-        lp = self._token_logprobs(hidden[tb, tsrc], ids_d[tb, tp])  # (N,)
-        sums = torch.zeros(b_count * a_count, device=dev, dtype=lp.dtype).index_add(0, trow, lp)
-        return self._finish(sums.view(b_count, a_count), enc, value_h)
+        return self._layer_masks(allowed, packed.pos.to(dev))
 
     def _same_image(self, ids: torch.Tensor) -> torch.Tensor:
         """(B, L, L) True where query and key are tokens of the same image: each run of
@@ -720,18 +834,22 @@ class ActionScorer:
             out[:, b, cont] = (pos[b, cont] - p + rope[:, b, :p].max() + 1)[None]
         return out
 
-    def _prefix_extras(self, enc: EncodedStates, rows: list[list[int]], plen: list[int],
-                       lmax: int) -> dict[str, Any]:
-        """The packed rows' image inputs (Idefics v1: features and per-token image mask)."""
+    def _prefix_extras(self, enc: EncodedStates, packed: _Packed,
+                       image_features: torch.Tensor | None = None) -> dict[str, Any]:
+        """The packed rows' image inputs (Idefics v1: features, computed here unless given,
+        and the per-token image mask)."""
         dev = self._device
         if self.family.name == "idefics":
             pv = None if enc.image_inputs is None else enc.image_inputs["pixel_values"]
-            key, feats = self._idefics_features(pv, enc.batch_size)
-            img = torch.zeros(enc.batch_size, lmax, 1, dtype=torch.long)
-            for b, row in enumerate(rows):
-                masks = enc.image_masks[b]
-                packed = masks[0][:plen[b]] + [m for mask in masks for m in mask[plen[b]:]]
-                img[b, :len(row), 0] = torch.tensor(packed, dtype=torch.long)
+            if image_features is None:
+                key, feats = self._idefics_features(pv, enc.batch_size)
+            else:
+                key, feats = self._idefics_feature_key(), image_features
+            img = torch.zeros(enc.batch_size, packed.ids.shape[1], 1, dtype=torch.long)
+            for b, row in enumerate(packed.rows):
+                masks, p = enc.image_masks[b], packed.plen[b]
+                flat = masks[0][:p] + [m for mask in masks for m in mask[p:]]
+                img[b, :len(row), 0] = torch.tensor(flat, dtype=torch.long)
             return {key: feats, "image_attention_mask": img.to(dev)}
         if enc.image_inputs is None:
             return {}

@@ -45,6 +45,10 @@ class VLMConfig:
     """LoRA dropout (the paper's 0)."""
     lora_targets: str = "q_proj,k_proj,v_proj"
     """Module names (comma-separated), a regex, or ``language`` (language model only)."""
+    lora_layers: int = 0
+    """Adapters only in the top K decoder layers of the language model (0: wherever
+    ``lora_targets`` matches, the paper's). The frozen layers below then run once per
+    state: their output is kept from the rollout and reused by the update."""
     use_image: bool = field(default=True, metadata=cli("--no-image", invert=True))
     """Give the model the image (off: the ablation that leaves the image out)."""
     use_text: bool = field(default=True, metadata=cli("--no-text", invert=True))
@@ -68,6 +72,8 @@ class VLMConfig:
             raise VlmAgentError(f"lora_alpha must be a positive number, not {self.lora_alpha}")
         if not 0 <= float(self.lora_dropout) < 1:
             raise VlmAgentError(f"lora_dropout must be in [0, 1), not {self.lora_dropout}")
+        if int(self.lora_layers) < 0:
+            raise VlmAgentError(f"lora_layers must not be negative, not {self.lora_layers}")
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> VLMConfig:

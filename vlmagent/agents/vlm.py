@@ -101,7 +101,7 @@ class VLMAgent(Agent):
         self.loaded = loaded
         self.peft_model = apply_lora(
             loaded.model, loaded.family, r=cfg.lora_r, alpha=cfg.lora_alpha,
-            dropout=cfg.lora_dropout, targets=cfg.lora_targets,
+            dropout=cfg.lora_dropout, targets=cfg.lora_targets, layers=cfg.lora_layers,
         )
         self.prompts = PromptBuilder(
             loaded.processor, loaded.family, state_template=cfg.state_template,
@@ -111,6 +111,7 @@ class VLMAgent(Agent):
         self.scorer = ActionScorer(
             self.peft_model, loaded.processor, loaded.family, self.prompts,
             mode=cfg.scoring, action_norm=cfg.action_norm, value_input=cfg.value_input,
+            keep_lower=True,
         )
         # The value head's init does not depend on what ran before in the process.
         with torch.random.fork_rng(devices=[]):
@@ -157,8 +158,13 @@ class VLMAgent(Agent):
 
         PPO scores every state twice (rollout, then update) and envs revisit states; the
         encoding (tokenizer + image processor) is a pure function of (image, text), so it
-        is kept for the last ``ENCODE_CACHE_SIZE`` states instead of being redone.
+        is kept for the last ``ENCODE_CACHE_SIZE`` states instead of being redone; so is,
+        with ``--lora-layers``, what the frozen layers below the adapters make of it
+        (:class:`~vlmagent.scoring.LowerState`, filled in by :meth:`_score`).
         """
+        return self._encode_keyed(images, texts)[0]
+
+    def _encode_keyed(self, images: Any, texts: list[str]) -> tuple[EncodedStates, list[bytes]]:
         keys = []
         for b, text in enumerate(texts):
             h = hashlib.blake2b(text.encode(), digest_size=16)
@@ -176,14 +182,20 @@ class VLMAgent(Agent):
             self._encodings.move_to_end(k)
         while len(self._encodings) > self.encode_cache_size:
             self._encodings.popitem(last=False)
-        return batch
+        return batch, keys
 
     def _score(self, obs: Obs):
         texts = list(obs["text"])
         images = obs.get("image") if self.prompts.use_image else None
         if self.prompts.use_image and images is None:
             raise VlmAgentError("this agent uses images but the observation has none")
-        return self.scorer.score_encoded(self._encode(images, texts))
+        enc, keys = self._encode_keyed(images, texts)
+        out = self.scorer.score_encoded(enc)
+        if out.lower is not None:
+            for key, state in zip(keys, out.lower, strict=True):
+                if key in self._encodings:
+                    self._encodings[key].lower = [state]
+        return out
 
     @property
     def score_name(self) -> str:  # type: ignore[override]
@@ -317,7 +329,8 @@ def dry_run_report(cfg: VLMConfig, num_actions: int, *, env: str = "fetch",
         base_params = sum(p.numel() for p in base.parameters())
         base_bytes = weight_bytes(base, quant, dtype)
         peft_model = apply_lora(base, family, r=cfg.lora_r, alpha=cfg.lora_alpha,
-                                dropout=cfg.lora_dropout, targets=cfg.lora_targets)
+                                dropout=cfg.lora_dropout, targets=cfg.lora_targets,
+                                layers=cfg.lora_layers)
         lora = count_lora_parameters(peft_model)
         lora_tensors = len(lora_parameters(peft_model))
     from vlmagent.models.families import text_config, text_hidden_size

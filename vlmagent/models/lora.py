@@ -6,6 +6,8 @@ Idefics' gated cross-attention alike: for Idefics-9B that is 79,003,648 paramete
 ``--lora-targets`` takes comma-separated module names, a regex (peft full-matches
 it against module paths), or the preset ``language``: q/k/v of the language model's
 self-attention only (the family's regex in :mod:`vlmagent.models.families`).
+``--lora-layers K`` keeps, of those, the ones in the top K decoder layers: everything
+below is frozen, so the scorer can keep its output (:mod:`vlmagent.models.layers`).
 
 peft keeps adapter weights in fp32 even on a bf16 or 4-bit base
 (``autocast_adapter_dtype``), which :func:`vlmagent.models.quant.weight_bytes` callers
@@ -56,6 +58,29 @@ def resolve_targets(targets: str | Sequence[str] | None, family: Family) -> list
     return text
 
 
+def top_layer_targets(model: nn.Module, targets: list[str] | str, layers: int) -> list[str]:
+    """The full module paths that ``targets`` (peft's names or regex) select AND that sit in
+    the top ``layers`` decoder layers of the language model (for Idefics v1 also the
+    cross-attention blocks before them); never the vision tower or a resampler."""
+    from vlmagent.models.layers import decoder_layers
+
+    dec = decoder_layers(model)
+    first = max(0, dec.count - layers)
+
+    def selected(name: str) -> bool:
+        if isinstance(targets, str):
+            return re.fullmatch(targets, name) is not None
+        return any(name == t or name.endswith("." + t) for t in targets)
+
+    names = [n for n, m in model.named_modules()
+             if isinstance(m, nn.Linear) and selected(n)
+             and (dec.layer_of(n) is not None and dec.layer_of(n) >= first)]
+    if not names:
+        raise VlmAgentError(f"--lora-targets matched no module in the top {layers} decoder "
+                            "layers")
+    return names
+
+
 def apply_lora(
     model: nn.Module,
     family: Family,
@@ -64,13 +89,20 @@ def apply_lora(
     alpha: float = 16,
     dropout: float = 0.0,
     targets: str | Sequence[str] | None = None,
+    layers: int = 0,
 ) -> Any:
-    """Wrap a frozen base model in a peft ``PeftModel`` with fresh LoRA adapters."""
+    """Wrap a frozen base model in a peft ``PeftModel`` with fresh LoRA adapters; with
+    ``layers`` > 0 only on the targets inside the top ``layers`` decoder layers
+    (:func:`top_layer_targets`)."""
     from peft import LoraConfig, get_peft_model
 
     if r <= 0:
         raise VlmAgentError(f"--lora-r must be positive, got {r}")
+    if layers < 0:
+        raise VlmAgentError(f"--lora-layers must not be negative, got {layers}")
     target_modules = resolve_targets(targets, family)
+    if layers:
+        target_modules = top_layer_targets(model, target_modules, layers)
     config = LoraConfig(
         r=r, lora_alpha=alpha, lora_dropout=dropout, target_modules=target_modules,
         bias="none",
