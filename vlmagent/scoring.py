@@ -472,7 +472,7 @@ class ActionScorer:
             words.append(row_w)
 
         image_masks = None
-        if self.family.name == "idefics":
+        if self.family.cross_attends_image:
             image_masks = [[self._idefics_image_mask(s) if use_image else [0] * len(s)
                             for s in row] for row in seqs]
         return EncodedStates(seqs, starts, ends, values, words, image_inputs, image_masks)
@@ -647,7 +647,7 @@ class ActionScorer:
 
     def _extra_single(self, enc: EncodedStates, b: int, a: int) -> dict[str, Any]:
         dev = self._device
-        if self.family.name == "idefics":
+        if self.family.cross_attends_image:
             pv = None if enc.image_inputs is None else enc.image_inputs["pixel_values"][b:b + 1]
             key, feats = self._idefics_features(pv, 1)
             img_mask = torch.tensor(enc.image_masks[b][a], device=dev)[None, :, None]
@@ -675,7 +675,7 @@ class ActionScorer:
             for b, st in enumerate(lower):
                 start[b, :st.hidden.shape[0]] = st.hidden.to(dev)
             feats = None
-            if self.family.name == "idefics" and enc.image_inputs is not None:
+            if self.family.cross_attends_image and enc.image_inputs is not None:
                 feats = torch.stack([st.image_features for st in lower]).to(dev, self._dtype)
             extra = self._prefix_extras(enc, packed, image_features=feats)
             with self.frozen_lower.replay(start):
@@ -708,7 +708,7 @@ class ActionScorer:
             self._run(sub_packed.ids.to(dev), sub_mask, sub_packed.rope_pos.to(dev), extra)
         hidden = kept[0]  # (B', L', H)
         feats = None
-        if self.family.name == "idefics" and sub.image_inputs is not None:
+        if self.family.cross_attends_image and sub.image_inputs is not None:
             key = next(k for k in ("perceiver_embeddings", "image_encoder_embeddings")
                        if k in extra)
             feats = extra[key]  # (B', S, D)
@@ -839,7 +839,7 @@ class ActionScorer:
         """The packed rows' image inputs (Idefics v1: features, computed here unless given,
         and the per-token image mask)."""
         dev = self._device
-        if self.family.name == "idefics":
+        if self.family.cross_attends_image:
             pv = None if enc.image_inputs is None else enc.image_inputs["pixel_values"]
             if image_features is None:
                 key, feats = self._idefics_features(pv, enc.batch_size)

@@ -45,6 +45,10 @@ class Family:
     #: for Idefics v1, whose processor takes interleaved lists instead, so vlmagent
     #: tokenizes the prompt string itself and builds the image inputs.
     processor_expands_image: bool = True
+    #: The image enters through gated cross-attention (Idefics v1): vlmagent runs the
+    #: vision tower (and resampler) itself, once per state, passes the features to the
+    #: forward, and gives every token a mask saying whether it may attend to the image.
+    cross_attends_image: bool = False
     #: Multimodal RoPE (Qwen2-VL, Qwen2.5-VL, Qwen3-VL): text positions are 3-D (temporal,
     #: height, width) from the model's ``get_rope_index``; an image of h x w merged
     #: patches advances them by max(h, w), not by its token count.
@@ -80,6 +84,7 @@ FAMILIES: dict[str, Family] = {
             rf"model\.layers\.\d+\.self_attn\.{_QKV}",
             image_text="<fake_token_around_image><image><fake_token_around_image>",
             processor_expands_image=False,
+            cross_attends_image=True,
         ),
         Family("idefics2", ("idefics2",), True, rf".*text_model.*\.{_QKV}"),
         Family("idefics3", ("idefics3",), True, rf".*text_model.*\.{_QKV}"),
