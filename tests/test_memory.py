@@ -62,16 +62,19 @@ def test_weights_gradients_and_adam_state_are_exact(tiny_idefics_dir):
     assert report["activation_bytes"] == sum(report[k] for k in ACTIVATION_KEYS)
 
 
-CASES = [("idefics", "prefix", "fp32", 4), ("idefics", "prefix", "bf16", 12),
-         ("idefics", "full", "fp32", 4), ("llama", "prefix", "fp32", 12),
-         ("llama", "full", "bf16", 4), ("llava", "prefix", "fp32", 4)]
+CASES = [("idefics", "prefix", "fp32", 4, 0), ("idefics", "prefix", "bf16", 12, 0),
+         ("idefics", "full", "fp32", 4, 0), ("llama", "prefix", "fp32", 12, 0),
+         ("llama", "full", "bf16", 4, 0), ("llava", "prefix", "fp32", 4, 0),
+         ("idefics", "prefix", "fp32", 12, 1), ("llava", "prefix", "fp32", 4, 1)]
 
 
-@pytest.mark.parametrize(("family", "scoring", "dtype", "minibatch"), CASES,
-                         ids=["-".join(map(str, c)) for c in CASES])
+@pytest.mark.parametrize(("family", "scoring", "dtype", "minibatch", "lora_layers"), CASES,
+                         ids=["-".join(map(str, c[:4])) + (f"-top{c[4]}" if c[4] else "")
+                              for c in CASES])
 def test_activation_estimate_matches_what_autograd_saves(tiny_model_dir, family, scoring,
-                                                         dtype, minibatch):
-    agent, cfg = _agent(tiny_model_dir(family), scoring=scoring, dtype=dtype)
+                                                         dtype, minibatch, lora_layers):
+    agent, cfg = _agent(tiny_model_dir(family), scoring=scoring, dtype=dtype,
+                        lora_layers=lora_layers)
     report = dry_run_report(cfg, len(agent.action_names), env=ENV, minibatch_size=minibatch)
     assert report["token_count"] == "tokenizer"
     assert report["minibatch_size"] == minibatch

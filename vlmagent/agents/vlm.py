@@ -349,9 +349,13 @@ def dry_run_report(cfg: VLMConfig, num_actions: int, *, env: str = "fetch",
     compute = torch.empty((), dtype=dtype).element_size()
     sliding = ("sliding_attention" in set(getattr(text_cfg, "layer_types", None) or ())
                and bool(getattr(text_cfg, "sliding_window", None)))
+    from vlmagent.models.layers import adapter_start, decoder_layers
+
+    hf = peft_model.get_base_model()
+    start = adapter_start(hf, decoder_layers(hf)) if cfg.scoring == "prefix" else 0
     terms = memory.activation_estimate(
         family.name, config, rows, memory.lora_sites(peft_model), minibatch_size, compute,
-        mode=cfg.scoring, sliding_window=sliding,
+        mode=cfg.scoring, sliding_window=sliding, from_layer=start,
     )
     report: dict[str, Any] = {
         "family": family.name,

@@ -263,8 +263,10 @@ def _lora_bytes(sites: Sequence[LoraSite], text_tokens: int, vision_tokens: int,
 
 def activation_estimate(family: str, config: Any, rows: RowTokens, sites: Sequence[LoraSite],
                         minibatch: int, dtype_bytes: int, mode: str = "prefix",
-                        sliding_window: bool = False) -> dict[str, int]:
-    """The estimated bytes one minibatch's forward keeps for backward, by term."""
+                        sliding_window: bool = False, from_layer: int = 0) -> dict[str, int]:
+    """The estimated bytes one minibatch's forward keeps for backward, by term.
+    ``from_layer``: the forward starts at this decoder layer (``--lora-layers``: the
+    frozen layers below are replayed from a kept hidden state and keep nothing)."""
     tc = _text_config(config)
     e = int(dtype_bytes)
     hidden, vocab = int(tc.hidden_size), int(tc.vocab_size)
@@ -275,7 +277,9 @@ def activation_estimate(family: str, config: Any, rows: RowTokens, sites: Sequen
     images = len(lengths) if rows.vision_tokens else 0  # the full path encodes per row
     cross = rows.cross_tokens * images
     vision_adapted = any(s.tower in ("vision", "resampler") for s in sites)
-    text = _text_layers(config, family) * tokens * _text_layer_bytes(config, family, e)
+    n_layers = int(tc.num_hidden_layers)
+    kept = (n_layers - from_layer) / n_layers
+    text = _text_layers(config, family) * kept * tokens * _text_layer_bytes(config, family, e)
     text += tokens * 4 * hidden  # final norm
     vision = _vision_bytes(config, family, rows.vision_tokens, e) * images if vision_adapted else 0
     lora = _lora_bytes(sites, tokens, rows.vision_tokens, cross, images, e)
