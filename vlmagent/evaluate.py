@@ -182,75 +182,63 @@ def _evaluate(agent: Any, env_name: str, *, episodes: int, seed: int, greedy: bo
     import torch
 
     from vlmagent.envs import make_env
+    from vlmagent.episodes import play_episodes
 
     if episodes < 1:
         raise ValueError("episodes must be >= 1")
     seeds = eval_seeds(seed, episodes)
     envs = [make_env(env_name, **(env_options or {})) for _ in range(min(num_envs, episodes))]
-    returns: dict[int, float] = {}
-    lengths: dict[int, int] = {}
-    records: dict[int, EpisodeRecord] = {}
-    pending = list(range(episodes))
+    # Each episode samples from its own generator, seeded with its env seed: the result
+    # does not depend on batching, and two agents share their random numbers.
+    rngs: dict[int, torch.Generator] = {}
 
-    def start(k: int) -> dict[str, Any]:
-        i = pending.pop(0)
-        obs, _ = envs[k].reset(seed=seeds[i])
-        rng = torch.Generator().manual_seed(seeds[i])
-        steps: list[StepRecord] | None = [] if i < record else None
-        return {"episode": i, "obs": obs, "ret": 0.0, "len": 0, "rng": rng, "steps": steps}
-
-    slots: list[dict[str, Any] | None] = [start(k) for k in range(len(envs))]
-    while any(s is not None for s in slots):
-        threads.adapt()
-        active = [k for k, s in enumerate(slots) if s is not None]
-        batch = {
-            "image": np.stack([slots[k]["obs"]["image"] for k in active]),
-            "text": [slots[k]["obs"]["text"] for k in active],
-        }
-        recording = any(slots[k]["steps"] is not None for k in active)
+    def decide(batch: dict[str, Any], running: list[int]) -> tuple[list[int], list[Any]]:
+        recording = any(i < record for i in running)
         seen = agent.inspect(batch) if recording else None
         probs = seen.probs if seen is not None else agent.action_probs(batch).cpu()  # (B, A)
-        for row, k in enumerate(active):
-            slot = slots[k]
+        actions = []
+        for row, i in enumerate(running):
             if greedy:
-                a = int(probs[row].argmax())
-            else:
-                a = int(torch.multinomial(probs[row], 1, generator=slot["rng"]))
-            before = slot["obs"]
-            obs, reward, terminated, truncated, _ = envs[k].step(a)
-            if seen is not None and slot["steps"] is not None:
-                slot["steps"].append(_step_record(seen, row, before, a, reward, terminated,
-                                                  truncated))
-            slot["ret"] += float(reward)
-            slot["len"] += 1
-            slot["obs"] = obs
-            if terminated or truncated:
-                returns[slot["episode"]] = slot["ret"]
-                lengths[slot["episode"]] = slot["len"]
-                if slot["steps"] is not None:
-                    records[slot["episode"]] = EpisodeRecord(
-                        seeds[slot["episode"]], slot["steps"], obs["image"], obs["text"])
-                if on_episode is not None:
-                    on_episode(len(returns), slot["ret"], slot["len"])
-                slots[k] = start(k) if pending else None
-    for env in envs:
-        env.close()
-    order = range(episodes)
-    return EpisodeStats([returns[i] for i in order], [lengths[i] for i in order], seeds,
-                        [records[i] for i in sorted(records)])
+                actions.append(int(probs[row].argmax()))
+                continue
+            rng = rngs.setdefault(i, torch.Generator().manual_seed(seeds[i]))
+            actions.append(int(torch.multinomial(probs[row], 1, generator=rng)))
+        return actions, [(seen, row) for row in range(len(running))]
+
+    finished = [0]
+
+    def count(ep: Any) -> None:
+        finished[0] += 1
+        rngs.pop(ep.index, None)
+        if on_episode is not None:
+            on_episode(finished[0], ep.ret, ep.length)
+
+    try:
+        played = play_episodes(envs, seeds, decide, keep=lambda i: i < record,
+                               on_episode=count)
+    finally:
+        for env in envs:
+            env.close()
+    records = [EpisodeRecord(ep.seed, [_step_record(st) for st in ep.steps],
+                             ep.final_obs["image"], ep.final_obs["text"])
+               for ep in played if ep.index < record]
+    return EpisodeStats([ep.ret for ep in played], [ep.length for ep in played], seeds,
+                        records)
 
 
-def _step_record(seen: Any, row: int, obs: dict[str, Any], action: int, reward: float,
-                 terminated: bool, truncated: bool) -> StepRecord:
-    """Row ``row`` of an :class:`~vlmagent.agents.base.Inspection` and its step's outcome."""
+def _step_record(step: Any) -> StepRecord:
+    """A played step whose info is ``(inspection, row)`` (:class:`~vlmagent.agents.base.
+    Inspection` of the batch it was in) as a :class:`StepRecord`."""
+    seen, row = step.info
+    obs = step.obs
     return StepRecord(
         image=np.asarray(obs["image"]),
         text=str(obs["text"]),
         probs=seen.probs[row].double().numpy(),
-        action=int(action),
-        reward=float(reward),
-        terminated=bool(terminated),
-        truncated=bool(truncated),
+        action=int(step.action),
+        reward=float(step.reward),
+        terminated=bool(step.terminated),
+        truncated=bool(step.truncated),
         value=None if seen.values is None else float(seen.values[row]),
         scores=None if seen.scores is None else seen.scores[row].double().numpy(),
         state_prompt=seen.state_prompts[row],

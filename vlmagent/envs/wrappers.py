@@ -39,6 +39,10 @@ class World:
     """``renderer(size)(base_env)``: the full-grid RGB frame, ``size`` x ``size``."""
     describe: Callable[[Any, str, Sequence[str], int], str]
     """``describe(base_env, last_action, action_names, fov)``: the English description."""
+    state_key: Callable[[Any], bytes]
+    """``state_key(base_env)``: bytes equal exactly when the env is in the same state
+    (what the agent could see, not how it got there: FrozenLake's "I took action ..."
+    line and the step count are not in it). GiGPO's step groups are made of these."""
 
 
 def _frozenlake_renderer(size: int) -> Callable[[Any], np.ndarray]:
@@ -51,11 +55,22 @@ def _describe_frozenlake(base: Any, last: str, names: Sequence[str], fov: int) -
     return describe_frozenlake(base.desc, row, col, last, fov)
 
 
-FROZENLAKE = World("frozenlake", _frozenlake_renderer, _describe_frozenlake)
+def _frozenlake_state(base: Any) -> bytes:
+    return np.asarray(base.desc).tobytes() + int(base.s).to_bytes(4, "little")
+
+
+def _minigrid_state(base: Any) -> bytes:
+    carrying = base.carrying.encode() if base.carrying is not None else (0, 0, 0)
+    head = [int(v) for v in (*base.agent_pos, base.agent_dir, *carrying)]
+    return base.grid.encode().tobytes() + np.asarray(head, dtype=np.int16).tobytes()
+
+
+FROZENLAKE = World("frozenlake", _frozenlake_renderer, _describe_frozenlake, _frozenlake_state)
 MINIGRID = World(
     "minigrid",
     lambda size: lambda base: minigrid_frame(base, size),
     lambda base, last, names, fov: describe_minigrid_env(base, names),
+    _minigrid_state,
 )
 
 
@@ -203,6 +218,10 @@ class TextObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def describe(self) -> str:
         return self.world.describe(self.env.unwrapped, self._last, self._names, self.fov)
+
+    def state_key(self) -> bytes:
+        """The env's state as bytes (:attr:`World.state_key`)."""
+        return self.world.state_key(self.env.unwrapped)
 
     def reset(self, **kwargs: Any) -> tuple[dict[str, Any], dict[str, Any]]:
         obs, info = self.env.reset(**kwargs)
