@@ -11,6 +11,7 @@ import torch
 
 from vlmagent.agents import make_agent
 from vlmagent.envs import make_vec_env
+from vlmagent.ppo.advantages import Advantages
 from vlmagent.ppo.config import preset
 from vlmagent.ppo.gae import compute_gae
 from vlmagent.ppo.rollout import EnvRunner, Rollout, collect_rollout
@@ -73,7 +74,7 @@ def test_ppo_moves_probability_to_the_rewarded_action_of_a_bandit(tiny_idefics_d
         adv, ret = compute_gae(rollout.rewards, rollout.values, rollout.terminated,
                                rollout.truncated, rollout.next_value, valid=rollout.valid,
                                gamma=config.gamma, lam=config.gae_lambda)
-        ppo_update(agent, optimizer, params, rollout, adv, ret, config, rng)
+        ppo_update(agent, optimizer, params, rollout, Advantages(adv, ret), config, rng)
     after = agent.action_probs(obs)
     assert (after[:, target] > before[:, target] + 0.3).all(), (before, after)
 
@@ -145,7 +146,8 @@ def test_a_timeout_ends_the_return_unless_bootstrapping(bootstrap):
         truncated=torch.tensor([[False], [True], [False]]),
         valid=torch.tensor([[True], [True], [False]]), next_value=torch.tensor([0.5]),
     )
-    adv, ret = rollout_advantages(rollout, config)
+    out = rollout_advantages(rollout, config)
+    adv, ret = out.advantages, out.returns
     tail = 0.9 * 0.5 if bootstrap else 0.0  # return of step 1 (the timeout)
     assert ret[1, 0] == pytest.approx(tail)
     assert ret[0, 0] == pytest.approx(0.9 * tail)

@@ -21,6 +21,7 @@ from vlmagent.checkpoint import load_checkpoint, rebuild_agent
 from vlmagent.envs import action_names, make_vec_env
 from vlmagent.errors import VlmAgentError
 from vlmagent.evaluate import evaluate
+from vlmagent.ppo.advantages import Advantages
 from vlmagent.ppo.config import PPOConfig, preset
 from vlmagent.ppo.gae import compute_gae
 from vlmagent.ppo.rollout import EnvRunner, collect_rollout
@@ -188,7 +189,7 @@ def frozenlake_rollout(agent, steps=32):
 def run_update(agent, rollout, adv, ret, config):
     params = [p for ps in agent.trainable_groups().values() for p in ps]
     opt = torch.optim.Adam(params, lr=1e-3, eps=1e-5)
-    ppo_update(agent, opt, params, rollout, adv, ret, config, np.random.default_rng(0))
+    ppo_update(agent, opt, params, rollout, Advantages(adv, ret), config, np.random.default_rng(0))
     return params_of(agent)
 
 
@@ -214,7 +215,7 @@ def test_grad_accum_averages_minibatch_gradients_into_one_step(scope):
             return super().step(closure)
 
     ref_agent = copy.deepcopy(agent)
-    ppo_update(agent, Spy(params, lr=0.0), params, rollout, adv, ret, config,
+    ppo_update(agent, Spy(params, lr=0.0), params, rollout, Advantages(adv, ret), config,
                np.random.default_rng(0))
     assert len(steps) == 1
 
@@ -249,7 +250,7 @@ def optimizer_steps(agent, rollout, adv, ret, config, lr=0.0) -> tuple[int, dict
             count.append(1)
             return super().step(closure)
 
-    stats = ppo_update(agent, Counting(params, lr=lr), params, rollout, adv, ret, config,
+    stats = ppo_update(agent, Counting(params, lr=lr), params, rollout, Advantages(adv, ret), config,
                        np.random.default_rng(0))
     return len(count), stats
 
@@ -400,7 +401,7 @@ def policy_gradient(agent, rollout, adv, ret, config):
             seen.append(torch.cat([p.grad.reshape(-1) for p in policy]).clone())
             return super().step(closure)
 
-    ppo_update(agent, Spy(params, lr=0.0), params, rollout, adv, ret, config,
+    ppo_update(agent, Spy(params, lr=0.0), params, rollout, Advantages(adv, ret), config,
                np.random.default_rng(0))
     return seen[0]
 

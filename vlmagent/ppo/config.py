@@ -31,6 +31,25 @@ class PPOConfig:
     """Discount factor."""
     gae_lambda: float = 0.95
     """GAE lambda."""
+    advantage: str = "gae"
+    """The advantage estimator: ``gae`` (the value head as baseline), or a critic-free
+    group estimator on batches of complete episodes, ``group_size`` envs of a group
+    starting from one seed: ``grpo``, ``rloo`` or ``gigpo`` (see
+    :mod:`vlmagent.ppo.advantages`)."""
+    group_size: int = 8
+    """Group estimators: envs per group (they reset from the same seed); must divide
+    ``num_envs`` and be at least 2."""
+    step_weight: float = 1.0
+    """``gigpo``: weight of the step part (same-state comparisons) beside the episode part."""
+    group_scale: bool = True
+    """Group estimators: divide by the group's std (GRPO); off: the raw differences
+    (Dr. GRPO)."""
+    episode_mean: bool = True
+    """Group estimators: every episode weighs the same in the loss (a step of a length-L
+    episode weighs 1/L), so long failed episodes do not dominate it."""
+    drop_zero_groups: bool = True
+    """Group estimators: leave a group whose advantages are all 0 out of the update (it
+    carries no signal; its samples would only add entropy and noise steps)."""
     bootstrap_truncation: bool = False
     """Bootstrap a time-limit truncation from the value of the final observation (SB3)
     instead of ending the return there (CleanRL). Off: in these tasks the time limit is
@@ -120,7 +139,10 @@ class PPOConfig:
                 raise VlmAgentError(f"{name} must not be negative, not {getattr(self, name)}")
         if self.eval_every > 0 and self.eval_episodes < 1:
             raise VlmAgentError("eval_episodes must be at least 1 when evaluating (eval_every > 0)")
-        if self.batch_size < 2 * self.num_minibatches:
+        from vlmagent.ppo.advantages import ESTIMATORS
+
+        episodes = self.advantage in ESTIMATORS and ESTIMATORS[self.advantage].episodes
+        if not episodes and self.batch_size < 2 * self.num_minibatches:
             raise VlmAgentError(
                 f"{self.num_minibatches} minibatches of a {self.batch_size}-sample rollout "
                 "leave fewer than 2 samples each (their normalized advantages are 0); "
@@ -131,6 +153,19 @@ class PPOConfig:
         for name in ("clip_coef", "lr", "value_lr", "max_grad_norm"):
             if getattr(self, name) <= 0:
                 raise VlmAgentError(f"{name} must be positive, not {getattr(self, name)}")
+        if self.advantage not in ESTIMATORS:
+            raise VlmAgentError(f"unknown advantage estimator {self.advantage!r}; choose "
+                                f"{', '.join(ESTIMATORS)}")
+        if ESTIMATORS[self.advantage].episodes:
+            if self.group_size < 2:
+                raise VlmAgentError(f"--advantage {self.advantage} compares the episodes of a "
+                                    f"group: --group-size must be at least 2, not "
+                                    f"{self.group_size}")
+            if self.num_envs % self.group_size:
+                raise VlmAgentError(f"--group-size {self.group_size} must divide --num-envs "
+                                    f"{self.num_envs}")
+        if self.step_weight < 0:
+            raise VlmAgentError(f"step_weight must not be negative, not {self.step_weight}")
         if self.norm_adv_scope not in ("minibatch", "batch"):
             raise VlmAgentError(
                 f"norm_adv_scope must be 'minibatch' or 'batch', not {self.norm_adv_scope!r}"
@@ -142,8 +177,16 @@ class PPOConfig:
 
     @property
     def batch_size(self) -> int:
-        """Samples per rollout in one process."""
+        """Samples per rollout in one process (a batch of episodes: about ``num_envs``
+        times the mean episode length)."""
         return self.num_envs * self.num_steps
+
+    @property
+    def estimator(self) -> Any:
+        """The advantage estimator's record (:data:`vlmagent.ppo.advantages.ESTIMATORS`)."""
+        from vlmagent.ppo.advantages import ESTIMATORS
+
+        return ESTIMATORS[self.advantage]
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

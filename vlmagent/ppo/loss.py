@@ -32,18 +32,27 @@ def normalize_advantages(advantages: torch.Tensor, eps: float = 1e-8) -> torch.T
     return (advantages - advantages.mean()) / (advantages.std() + eps)
 
 
+def weighted_mean(x: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
+    """``x.mean()``, or ``sum(w * x) / sum(w)`` with per-sample ``weights``."""
+    if weights is None:
+        return x.mean()
+    return (x * weights).sum() / weights.sum().clamp(min=1e-12)
+
+
 def policy_loss(
     newlogprob: torch.Tensor,
     oldlogprob: torch.Tensor,
     advantages: torch.Tensor,
     clip_coef: float,
+    weights: torch.Tensor | None = None,
 ) -> PolicyLoss:
-    """PPO's clipped surrogate: ``max(-A * ratio, -A * clip(ratio, 1 - c, 1 + c)).mean()``."""
+    """PPO's clipped surrogate: ``max(-A * ratio, -A * clip(ratio, 1 - c, 1 + c)).mean()``
+    (a ``weights``-weighted mean when given: the group estimators' per-episode weights)."""
     logratio = newlogprob - oldlogprob
     ratio = logratio.exp()
     pg_loss1 = -advantages * ratio
     pg_loss2 = -advantages * torch.clamp(ratio, 1 - clip_coef, 1 + clip_coef)
-    pg_loss = torch.max(pg_loss1, pg_loss2).mean()
+    pg_loss = weighted_mean(torch.max(pg_loss1, pg_loss2), weights)
     with torch.no_grad():
         old_approx_kl = (-logratio).mean()
         approx_kl = ((ratio - 1) - logratio).mean()
@@ -68,9 +77,10 @@ def value_loss(
     return 0.5 * torch.max(v_loss_unclipped, v_loss_clipped).mean()
 
 
-def entropy_loss(entropy: torch.Tensor) -> torch.Tensor:
-    """Mean entropy; the total loss subtracts ``ent_coef`` times it (a bonus)."""
-    return entropy.mean()
+def entropy_loss(entropy: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean entropy (weighted like the policy loss); the total loss subtracts ``ent_coef``
+    times it (a bonus)."""
+    return weighted_mean(entropy, weights)
 
 
 def explained_variance(y_pred: torch.Tensor, y_true: torch.Tensor) -> float:

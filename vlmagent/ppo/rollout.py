@@ -120,6 +120,9 @@ class EnvRunner:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Rebuild every env's state by replaying its current episode."""
+        if "start" not in state:
+            raise VlmAgentError("the checkpoint was written by an episode run (a group "
+                                "estimator), not a rollout run")
         if len(state["start"]) != self.num_envs:
             raise VlmAgentError(
                 f"checkpoint has {len(state['start'])} envs per process, "
@@ -162,6 +165,9 @@ class EnvRunner:
         self.ep_return = np.asarray(state["ep_return"], dtype=np.float64)
         self.ep_length = np.asarray(state["ep_length"], dtype=np.int64)
 
+    def close(self) -> None:
+        self.envs.close()
+
 
 @dataclass
 class Rollout:
@@ -183,6 +189,16 @@ class Rollout:
     action_log_probs: torch.Tensor | None = None
     """(T, N, A) log-probabilities of every action under the rollout's policy (for the
     exact KL of an update); None when not recorded."""
+    groups: torch.Tensor | None = None
+    """(N,) a batch of complete episodes (:func:`collect_episodes`): the group of each
+    env's episode (episodes of a group start from the same seed); None for a rollout."""
+    step_keys: torch.Tensor | None = None
+    """(T, N) int64 hash of the env's state before each step (GiGPO's step groups)."""
+
+    @property
+    def steps_taken(self) -> int:
+        """Real env steps in the batch (autoreset steps and padding excluded)."""
+        return int(self.valid.sum())
 
     @property
     def num_steps(self) -> int:
@@ -203,6 +219,105 @@ class Rollout:
             else:
                 out[key] = [value[i // n][i % n] for i in indices.tolist()]
         return out
+
+
+class EpisodeRunner:
+    """The envs of batches of complete episodes, for the group estimators: each batch plays
+    ONE episode on each of ``num_envs`` envs, the envs of a group (``group_size``
+    consecutive envs) from the same seed. Between batches no episode is running, so the
+    whole state is the number of batches played (the seeds follow from it)."""
+
+    def __init__(self, envs: Sequence[gym.Env], group_size: int, seed: int, rank: int = 0
+                 ) -> None:
+        if group_size < 1 or len(envs) % group_size:
+            raise VlmAgentError(f"--group-size {group_size} must divide --num-envs {len(envs)}")
+        self.envs = list(envs)
+        self.num_envs = len(self.envs)
+        self.group_size = int(group_size)
+        self.seed = int(seed)
+        self.rank = int(rank)
+        self.batches = 0
+
+    @property
+    def num_groups(self) -> int:
+        return self.num_envs // self.group_size
+
+    def next_seeds(self) -> list[int]:
+        """The reset seed of each env for the next batch (advances the batch counter).
+        Below 9,000,000, so never an evaluation seed (:data:`vlmagent.evaluate.EVAL_SEED_BASE`)."""
+        seeds = []
+        for g in range(self.num_groups):
+            mix = np.random.SeedSequence([self.seed, self.rank, self.batches, g])
+            seeds += [int(mix.generate_state(1)[0]) % 9_000_000] * self.group_size
+        self.batches += 1
+        return seeds
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"episode_batches": self.batches, "group_size": self.group_size}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if "episode_batches" not in state:
+            raise VlmAgentError("the checkpoint was written by a rollout run, not an episode run")
+        self.batches = int(state["episode_batches"])
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+def _state_hash(key: bytes) -> int:
+    return int.from_bytes(hashlib.blake2b(key, digest_size=8).digest(), "little", signed=True)
+
+
+def collect_episodes(agent: Agent, runner: EpisodeRunner, state_keys: bool = False) -> Rollout:
+    """One complete episode per env (:class:`EpisodeRunner`), laid out as a (T, N) rollout
+    with T the longest episode: env n's episode in column n, ``valid`` False after it ends
+    (an env that finished is not stepped or scored any more). ``state_keys``: also record
+    each step's state hash (``step_keys``)."""
+    from vlmagent.episodes import play_episodes
+
+    seeds = runner.next_seeds()
+
+    def decide(batch: dict[str, Any], running: list[int]) -> tuple[Any, list[Any]]:
+        action, logprob, value, all_lp = agent.act_full(batch)
+        all_lp = all_lp.float().cpu()
+        return action.cpu().tolist(), [(float(logprob[i]), float(value[i]), all_lp[i])
+                                       for i in range(len(running))]
+
+    played = play_episodes(runner.envs, seeds, decide, state_keys=state_keys)
+    n, t_max = runner.num_envs, max(ep.length for ep in played)
+    num_actions = played[0].steps[0].info[2].numel()
+    actions = torch.zeros(t_max, n, dtype=torch.long)
+    logprobs, values, rewards = (torch.zeros(t_max, n) for _ in range(3))
+    terminated = torch.zeros(t_max, n, dtype=torch.bool)
+    truncated = torch.zeros(t_max, n, dtype=torch.bool)
+    valid = torch.zeros(t_max, n, dtype=torch.bool)
+    keys = torch.zeros(t_max, n, dtype=torch.long)
+    all_logprobs = torch.zeros(t_max, n, num_actions)
+    first = played[0].steps[0].obs
+    images = np.zeros((t_max, n, *np.asarray(first["image"]).shape), dtype=np.uint8)
+    texts = [[""] * n for _ in range(t_max)]
+    for col, ep in enumerate(played):
+        for t, st in enumerate(ep.steps):
+            lp, v, all_lp = st.info
+            actions[t, col], logprobs[t, col], values[t, col] = st.action, lp, v
+            rewards[t, col] = st.reward
+            terminated[t, col], truncated[t, col] = st.terminated, st.truncated
+            valid[t, col] = True
+            all_logprobs[t, col] = all_lp
+            images[t, col] = st.obs["image"]
+            texts[t][col] = st.obs["text"]
+            if st.key is not None:
+                keys[t, col] = _state_hash(st.key)
+    groups = torch.arange(n) // runner.group_size
+    return Rollout(
+        obs={"image": images, "text": texts}, actions=actions, logprobs=logprobs,
+        values=values, rewards=rewards, terminated=terminated, truncated=truncated,
+        valid=valid, next_value=torch.zeros(n),
+        episodes=[Episode(ep.ret, ep.length) for ep in played],
+        action_log_probs=all_logprobs, groups=groups,
+        step_keys=keys if state_keys else None,
+    )
 
 
 def collect_rollout(agent: Agent, runner: EnvRunner, num_steps: int) -> Rollout:

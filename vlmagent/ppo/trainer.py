@@ -74,8 +74,8 @@ from vlmagent.checkpoint import agent_from_description, latest_checkpoint, rebui
 from vlmagent.errors import VlmAgentError
 from vlmagent.evaluate import success_rate
 from vlmagent.fileio import json_safe, write_text_atomic
+from vlmagent.ppo.advantages import Advantages
 from vlmagent.ppo.config import PPOConfig
-from vlmagent.ppo.gae import compute_gae
 from vlmagent.ppo.loss import (
     entropy_loss,
     explained_variance,
@@ -83,7 +83,13 @@ from vlmagent.ppo.loss import (
     policy_loss,
     value_loss,
 )
-from vlmagent.ppo.rollout import EnvRunner, Rollout, collect_rollout
+from vlmagent.ppo.rollout import (
+    EnvRunner,
+    EpisodeRunner,
+    Rollout,
+    collect_episodes,
+    collect_rollout,
+)
 from vlmagent.ppo.runio import (
     STATE_VERSION,
     Checkpoints,
@@ -182,7 +188,7 @@ def _set_numpy_rng_state(state: list[Any]) -> None:
     np.random.set_state((name, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
 
 
-def _rank_state(runner: EnvRunner, perm_rng: np.random.Generator) -> dict[str, Any]:
+def _rank_state(runner: EnvRunner | EpisodeRunner, perm_rng: np.random.Generator) -> dict[str, Any]:
     """Everything one process owns: RNGs and its envs."""
     return {
         "torch_rng": torch.get_rng_state(),
@@ -194,7 +200,7 @@ def _rank_state(runner: EnvRunner, perm_rng: np.random.Generator) -> dict[str, A
 
 
 def _load_rank_state(
-    state: dict[str, Any], runner: EnvRunner, perm_rng: np.random.Generator
+    state: dict[str, Any], runner: EnvRunner | EpisodeRunner, perm_rng: np.random.Generator
 ) -> None:
     runner.load_state_dict(state["envs"])
     torch.set_rng_state(state["torch_rng"])
@@ -206,15 +212,11 @@ def _load_rank_state(
 # --------------------------------------------------------------------------- update
 
 
-def rollout_advantages(rollout: Rollout, config: PPOConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    """GAE advantages and returns (T, N) of a rollout; a timeout ends the return unless
-    ``config.bootstrap_truncation`` (deviation 1)."""
-    ends = rollout.terminated
-    if not config.bootstrap_truncation:
-        ends = rollout.terminated | rollout.truncated
-    return compute_gae(rollout.rewards, rollout.values, ends, rollout.truncated,
-                       rollout.next_value, valid=rollout.valid, gamma=config.gamma,
-                       lam=config.gae_lambda)
+def rollout_advantages(rollout: Rollout, config: PPOConfig) -> Advantages:
+    """The advantages of a rollout or episode batch by ``config.advantage``
+    (:data:`vlmagent.ppo.advantages.ESTIMATORS`; GAE: a timeout ends the return unless
+    ``config.bootstrap_truncation``, deviation 1)."""
+    return config.estimator.compute(rollout, config)
 
 
 def exact_kl(old_log_probs: torch.Tensor, new_log_probs: torch.Tensor) -> torch.Tensor:
@@ -278,23 +280,35 @@ def ppo_update(
     optimizer: torch.optim.Optimizer | None,
     params: list[torch.nn.Parameter],
     rollout: Rollout,
-    advantages: torch.Tensor,
-    returns: torch.Tensor,
+    adv: Advantages,
     config: PPOConfig,
     perm_rng: np.random.Generator,
     world: int = 1,
 ) -> dict[str, float]:
-    """``update_epochs`` passes of minibatch PPO over one rollout; returns mean losses."""
+    """``update_epochs`` passes of minibatch PPO over one rollout; returns mean losses.
+
+    Samples that weigh 0 (a group estimator's groups without signal) leave the update; when
+    no sample with a non-zero advantage is left on any process, no step is taken
+    (``skipped`` = 1): an Adam step on an entropy-only gradient is as large as any other.
+    """
     device = agent.device
+    critic = config.estimator.needs_critic
     b_valid = _flatten(rollout.valid).numpy()
+    b_weights = None if adv.weights is None else _flatten(adv.weights).to(device)
+    if b_weights is not None:
+        b_valid = b_valid & (_flatten(adv.weights) > 0).numpy()
     b_inds = np.flatnonzero(b_valid)  # real transitions only (deviation 2)
     b_actions = _flatten(rollout.actions).to(device)
     b_logprobs = _flatten(rollout.logprobs).to(device)
     b_values = _flatten(rollout.values).to(device)
-    b_advantages = _flatten(advantages).to(device)
-    b_returns = _flatten(returns).to(device)
-    per_minibatch = config.norm_adv and config.norm_adv_scope == "minibatch"
-    if config.norm_adv and not per_minibatch:
+    b_advantages = _flatten(adv.advantages).to(device)
+    b_returns = _flatten(adv.returns).to(device)
+    signal = float((b_advantages[torch.as_tensor(b_inds, dtype=torch.long)] != 0).sum())
+    if float(_all_reduce_sum(torch.tensor([signal]), world)[0]) == 0:
+        return _update_stats(None, 0, rollout, adv, critic, [], world, skipped=True)
+    normalize = config.norm_adv and not config.estimator.normalized
+    per_minibatch = normalize and config.norm_adv_scope == "minibatch"
+    if normalize and not per_minibatch:
         # Over the rollout's real transitions, once (autoreset steps stay 0 and unused).
         b_advantages = b_advantages.clone()
         b_advantages[b_inds] = normalize_advantages(b_advantages[b_inds])
@@ -304,8 +318,7 @@ def ppo_update(
         b_old_all = rollout.action_log_probs.reshape(-1, rollout.action_log_probs.shape[-1])
         b_old_all = b_old_all.to(device)
 
-    keys = ("policy_loss", "value_loss", "entropy", "approx_kl", "old_approx_kl", "clipfrac",
-            "kl")
+    keys = _LOSS_KEYS
     sums = dict.fromkeys(keys, 0.0)
     samples = 0
     grad_norms: list[float] = []
@@ -343,13 +356,18 @@ def ppo_update(
                 mb_advantages = b_advantages[mb_inds]
                 if per_minibatch:
                     mb_advantages = normalize_advantages(mb_advantages)
-                pg = policy_loss(newlogprob, b_logprobs[mb_inds], mb_advantages, config.clip_coef)
-                v_loss = value_loss(
-                    newvalue, b_values[mb_inds], b_returns[mb_inds], config.clip_coef,
-                    config.clip_vloss,
-                )
-                ent = entropy_loss(entropy)
-                loss = pg.pg_loss - config.ent_coef * ent + config.vf_coef * v_loss
+                mb_weights = None if b_weights is None else b_weights[mb_inds]
+                pg = policy_loss(newlogprob, b_logprobs[mb_inds], mb_advantages, config.clip_coef,
+                                 mb_weights)
+                ent = entropy_loss(entropy, mb_weights)
+                loss = pg.pg_loss - config.ent_coef * ent
+                v_loss = torch.full((), float("nan"))
+                if critic:
+                    v_loss = value_loss(
+                        newvalue, b_values[mb_inds], b_returns[mb_inds], config.clip_coef,
+                        config.clip_vloss,
+                    )
+                    loss = loss + config.vf_coef * v_loss
                 if config.kl_coef:
                     loss = loss + config.kl_coef * kl
                 if loss.requires_grad:
@@ -382,21 +400,40 @@ def ppo_update(
             if kl_n and kl_sum / kl_n > config.target_kl:
                 break
 
+    return _update_stats(sums, samples, rollout, adv, critic, grad_norms, world)
+
+
+_LOSS_KEYS = ("policy_loss", "value_loss", "entropy", "approx_kl", "old_approx_kl", "clipfrac",
+              "kl")
+
+
+def _update_stats(sums: dict[str, float] | None, samples: int, rollout: Rollout,
+                  adv: Advantages, critic: bool, grad_norms: list[float], world: int,
+                  skipped: bool = False) -> dict[str, Any]:
+    """An update's metrics: loss means over every sample of every rank, explained variance
+    (with a critic), gradient norm, and the estimator's own metrics."""
+    sums = sums if sums is not None else dict.fromkeys(_LOSS_KEYS, 0.0)
     totals = _all_reduce_sum(
         torch.tensor([*sums.values(), float(samples)], dtype=torch.float64), world
     )
     n_total = float(totals[-1])
-    stats = {
+    stats: dict[str, Any] = {
         k: (float(v) / n_total if n_total else float("nan"))
-        for k, v in zip(keys, totals[:-1], strict=True)
+        for k, v in zip(_LOSS_KEYS, totals[:-1], strict=True)
     }
-    valid = rollout.valid.flatten()
-    ev = explained_variance(_flatten(rollout.values)[valid], _flatten(returns)[valid])
+    ev = float("nan")
+    if critic:
+        valid = rollout.valid.flatten()
+        ev = explained_variance(_flatten(rollout.values)[valid], _flatten(adv.returns)[valid])
     ev_sum = _all_reduce_sum(
         torch.tensor([0.0 if math.isnan(ev) else ev, 0.0 if math.isnan(ev) else 1.0]), world
     )
+    stats["value_loss"] = stats["value_loss"] if critic else float("nan")
     stats["explained_variance"] = float(ev_sum[0] / ev_sum[1]) if ev_sum[1] else float("nan")
     stats["grad_norm"] = float(np.mean(grad_norms)) if grad_norms else float("nan")
+    stats["skipped"] = int(skipped)
+    for key, value in adv.metrics.items():  # means over ranks
+        stats[key] = float(_all_reduce_sum(torch.tensor([value]), world)[0]) / world
     return stats
 
 
@@ -613,23 +650,26 @@ def _any_checkpoint(run_dir: Path) -> bool:
 
 def ppo_iteration(
     agent: Agent,
-    runner: EnvRunner,
+    runner: EnvRunner | EpisodeRunner,
     optimizer: torch.optim.Optimizer | None,
     params: list[torch.nn.Parameter],
     config: PPOConfig,
     perm_rng: np.random.Generator,
     world: int = 1,
-) -> tuple[list[tuple[float, int]], dict[str, float]]:
-    """One PPO iteration: a rollout, GAE, the clipped-surrogate update.
+) -> tuple[list[tuple[float, int]], dict[str, float], int]:
+    """One PPO iteration: a rollout (or, for a group estimator, one complete episode per
+    env), the advantages, the clipped-surrogate update.
 
-    Returns the episodes that finished during the rollout, as ``(return, length)``, and
-    the update's mean losses and diagnostics.
+    Returns the episodes that finished, as ``(return, length)``, the update's mean losses
+    and diagnostics, and the env steps this process took.
     """
-    rollout = collect_rollout(agent, runner, config.num_steps)
-    advantages, returns = rollout_advantages(rollout, config)
-    losses = ppo_update(agent, optimizer, params, rollout, advantages, returns, config,
-                        perm_rng, world)
-    return [(e.ret, e.length) for e in rollout.episodes], losses
+    if config.estimator.episodes:
+        rollout = collect_episodes(agent, runner, state_keys=config.advantage == "gigpo")
+    else:
+        rollout = collect_rollout(agent, runner, config.num_steps)
+    adv = rollout_advantages(rollout, config)
+    losses = ppo_update(agent, optimizer, params, rollout, adv, config, perm_rng, world)
+    return [(e.ret, e.length) for e in rollout.episodes], losses, rollout.steps_taken
 
 
 def train_loop(
@@ -675,18 +715,31 @@ def _train_loop(
                                 "--final-eval-episodes of at least 1")
     acc = accelerator if accelerator is not None else make_accelerator()
     rank, world, is_main = acc.process_index, acc.num_processes, acc.is_main_process
+    episodes_mode = config.estimator.episodes
     steps_per_update = config.batch_size * world
-    num_updates = config.total_steps // steps_per_update
-    if num_updates < 1:
+    # A batch of episodes has as many steps as the episodes take: run by steps.
+    num_updates = None if episodes_mode else config.total_steps // steps_per_update
+    if num_updates is not None and num_updates < 1:
         raise VlmAgentError(
             f"total steps {config.total_steps} is less than one update "
             f"({config.num_envs} envs x {config.num_steps} steps x {world} processes)"
         )
     out_dir = Path(out_dir)
-    optimizer, scheduler, params = _optimizer(agent, config, num_updates, acc.device, world)
+    progress = {"step": 0}  # what the LR schedule reads in episode mode
+    optimizer, scheduler, params = _optimizer(agent, config, num_updates, acc.device, world,
+                                              progress)
     runner, perm_rng, counters = _start_state(env_name, env_options, config, rank, world,
                                               optimizer, scheduler, resume_state, agent.device)
-    counters["update"] = min(counters["update"], num_updates)
+    progress["step"] = counters["global_step"]
+    if num_updates is not None:
+        counters["update"] = min(counters["update"], num_updates)
+
+    def finished() -> bool:
+        if num_updates is None:
+            return counters["global_step"] >= config.total_steps
+        return counters["update"] >= num_updates
+
+    planned = config.total_steps if num_updates is None else num_updates * steps_per_update
     run_config = {
         "env": env_name,
         "env_options": env_options,
@@ -716,12 +769,12 @@ def _train_loop(
     saved_step = counters["global_step"] if resume_state is not None else None
     try:
         with StopSignals(quiet=not is_main) as stop:
-            while counters["update"] < num_updates:
+            while not finished():
                 lr_now = _group_lr(optimizer, "policy", config.lr)
                 value_lr_now = _group_lr(optimizer, "value", config.value_lr)
                 try:
-                    episodes, losses = ppo_iteration(agent, runner, optimizer, params, config,
-                                                     perm_rng, world)
+                    episodes, losses, taken = ppo_iteration(agent, runner, optimizer, params,
+                                                            config, perm_rng, world)
                 except NonFiniteUpdate as exc:
                     last = (f"the last checkpoint is step {saved_step}" if saved_step
                             else "no checkpoint was written")
@@ -730,11 +783,14 @@ def _train_loop(
                         f"gradient ({exc.grad_norm}); stopped without saving it ({last}); "
                         "try a smaller --lr or --max-grad-norm"
                     ) from None
+                prev_step = counters["global_step"]
+                counters["global_step"] += (
+                    int(_all_reduce_sum(torch.tensor([float(taken)]), world)[0])
+                    if episodes_mode else steps_per_update)
+                counters["update"] += 1
+                progress["step"] = counters["global_step"]
                 if scheduler is not None:
                     scheduler.step()
-                prev_step = counters["global_step"]
-                counters["global_step"] += steps_per_update
-                counters["update"] += 1
                 episodes = _gather(episodes, world)
                 counters["episodes"] += len(episodes)
                 elapsed = max(time.time() - start_time, 1e-9)
@@ -743,7 +799,7 @@ def _train_loop(
                     **_episode_stats(episodes),
                     **losses,
                     "lr": lr_now,
-                    "value_lr": value_lr_now,
+                    "value_lr": value_lr_now if config.estimator.needs_critic else None,
                     "sps": int((counters["global_step"] - start_step) / elapsed),
                     "threads": torch.get_num_threads(),
                 })
@@ -753,13 +809,12 @@ def _train_loop(
                     if is_main:  # held-out seeds, isolated RNG: training is unaffected
                         log.evaluation(step, _evaluate(agent, env_name, config, env_options))
                     acc.wait_for_everyone()
-                if _crossed(step, prev_step, config.checkpoint_every) and (
-                        counters["update"] < num_updates):
+                if _crossed(step, prev_step, config.checkpoint_every) and not finished():
                     saved_step = step
                     save(ckpts.step_path(step))
                 if is_main and on_update is not None:
                     try:
-                        on_update({**last_metrics, "total_steps": num_updates * steps_per_update})
+                        on_update({**last_metrics, "total_steps": planned})
                     except KeyboardInterrupt:  # a callback's way to stop (at this boundary)
                         stop.request()
                 if stop.agreed(world):
@@ -782,26 +837,36 @@ def _train_loop(
         return TrainResult("interrupted", step, out_dir, path, last_metrics)
     finally:
         log.close()
-        runner.envs.close()
+        runner.close()
 
 
-def _optimizer(agent: Agent, config: PPOConfig, num_updates: int, device: Any, world: int
+def _optimizer(agent: Agent, config: PPOConfig, num_updates: int | None, device: Any,
+               world: int, progress: dict[str, int]
                ) -> tuple[torch.optim.Optimizer | None, Any, list[torch.nn.Parameter]]:
-    """Adam over the agent's parameter groups (two learning rates), the linear schedule,
-    and the flat parameter list; parameters broadcast from rank 0."""
+    """Adam over the agent's parameter groups (two learning rates; no "value" group when
+    the estimator uses no critic), the linear schedule (by updates, or, for batches of
+    episodes, by ``progress["step"]`` of ``total_steps``), and the flat parameter list;
+    parameters broadcast from rank 0."""
     if agent.device != device:
         agent.to(device)
     agent.train()
     lrs = {"policy": config.lr, "value": config.value_lr}
+    groups = agent.trainable_groups()
+    if not config.estimator.needs_critic:
+        groups = {k: v for k, v in groups.items() if k != "value"}
     param_groups = [{"params": list(ps), "lr": lrs[name], "name": name}
-                    for name, ps in agent.trainable_groups().items() if ps]
+                    for name, ps in groups.items() if ps]
     params = [p for g in param_groups for p in g["params"]]
     if not params:
         return None, None, params
     optimizer = torch.optim.Adam(param_groups, eps=config.adam_eps)
 
     def lr_lambda(k: int) -> float:  # CleanRL's frac = 1 - (update - 1) / num_updates
-        return max(0.0, 1.0 - k / num_updates) if config.anneal_lr else 1.0
+        if not config.anneal_lr:
+            return 1.0
+        if num_updates is None:
+            return max(0.0, 1.0 - progress["step"] / config.total_steps)
+        return max(0.0, 1.0 - k / num_updates)
 
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda)
     if world > 1:
@@ -817,15 +882,22 @@ def _start_state(env_name: str, env_options: dict[str, Any], config: PPOConfig, 
                  resume_state: dict[str, Any] | None, acc_device: Any = "cpu"
                  ) -> tuple[EnvRunner, np.random.Generator, dict[str, int]]:
     """This process's envs, RNGs and counters: fresh (seeded) or from a checkpoint."""
-    from vlmagent.envs import make_vec_env
+    from vlmagent.envs import make_env, make_vec_env
 
     seeds = [config.seed + rank * config.num_envs + i for i in range(config.num_envs)]
-    envs = make_vec_env(env_name, config.num_envs, seed=seeds[0], **env_options)
+
+    def new_runner(start_seeds: list[int]) -> EnvRunner | EpisodeRunner:
+        if config.estimator.episodes:
+            envs = [make_env(env_name, **env_options) for _ in range(config.num_envs)]
+            return EpisodeRunner(envs, config.group_size, config.seed, rank)
+        return EnvRunner(make_vec_env(env_name, config.num_envs, seed=start_seeds[0],
+                                      **env_options), start_seeds)
+
     perm_rng = np.random.default_rng(config.seed + rank)
     counters = {"update": 0, "global_step": 0, "episodes": 0}
     if resume_state is None:
         seed_everything(config.seed + rank)
-        return EnvRunner(envs, seeds), perm_rng, counters
+        return new_runner(seeds), perm_rng, counters
     if resume_state.get("version") != STATE_VERSION:
         raise VlmAgentError(
             f"trainer state version {resume_state.get('version')!r} is not {STATE_VERSION}"
@@ -838,12 +910,12 @@ def _start_state(env_name: str, env_options: dict[str, Any], config: PPOConfig, 
         scheduler.load_state_dict(resume_state["scheduler"])
     rank_states = resume_state["ranks"]
     if rank < len(rank_states):
-        runner = EnvRunner(envs, seeds)
+        runner = new_runner(seeds)
         _load_rank_state(rank_states[rank], runner, perm_rng)
     else:
         # This rank was not in the checkpoint (more processes now): fresh envs.
         seed_everything(config.seed + rank + counters["global_step"])
-        runner = EnvRunner(envs, [s + counters["global_step"] for s in seeds])
+        runner = new_runner([s + counters["global_step"] for s in seeds])
     saved_threads, threads = resume_state.get("torch_threads"), torch.get_num_threads()
     saved_device = resume_state.get("device")
     if rank == 0 and ((saved_threads not in (None, threads))
@@ -851,7 +923,7 @@ def _start_state(env_name: str, env_options: dict[str, Any], config: PPOConfig, 
         print(f"note: checkpointed with {saved_threads} torch threads on {saved_device}, "
               f"resuming with {threads} on {acc_device}: the run continues to numerical "
               "precision (about 1e-8 in the losses), not bit for bit", file=sys.stderr)
-    if int(resume_state.get("world_size", world)) != world:
+    if int(resume_state.get("world_size", world)) != world and not config.estimator.episodes:
         # Another number of processes: count updates by steps (not exact any more).
         counters["update"] = counters["global_step"] // (config.batch_size * world)
     return runner, perm_rng, counters
