@@ -60,6 +60,7 @@ import math
 import random
 import sys
 import time
+import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -790,7 +791,11 @@ def _train_loop(
                 counters["update"] += 1
                 progress["step"] = counters["global_step"]
                 if scheduler is not None:
-                    scheduler.step()
+                    with warnings.catch_warnings():
+                        # An update without signal takes no optimizer step; the schedule
+                        # still follows the steps taken.
+                        warnings.filterwarnings("ignore", "Detected call of `lr_scheduler")
+                        scheduler.step()
                 episodes = _gather(episodes, world)
                 counters["episodes"] += len(episodes)
                 elapsed = max(time.time() - start_time, 1e-9)
@@ -872,8 +877,11 @@ def _optimizer(agent: Agent, config: PPOConfig, num_updates: int | None, device:
     if world > 1:
         import torch.distributed as dist
 
-        for p in params:
-            dist.broadcast(p.data, src=0)
+        # Every trainable group, also one the estimator leaves out of the optimizer (the
+        # value head without a critic): every rank holds the same agent.
+        for ps in agent.trainable_groups().values():
+            for p in ps:
+                dist.broadcast(p.data, src=0)
     return optimizer, scheduler, params
 
 
