@@ -38,9 +38,9 @@ class Step:
     truncated: bool
     info: Any = None
     """What ``decide`` returned for this step."""
-    key: bytes | None = None
-    """The env's state key before the step (``state_keys=True``), see
-    :meth:`vlmagent.envs.wrappers.TextObservation.state_key`."""
+    label: Any = None
+    """What ``label(env)`` said of the env before the step (e.g. its state key,
+    :meth:`vlmagent.envs.wrappers.TextObservation.state_key`, or the oracle's actions)."""
 
 
 @dataclass
@@ -68,12 +68,13 @@ def play_episodes(
     decide: Decide,
     *,
     keep: Callable[[int], bool] = lambda i: True,
-    state_keys: bool = False,
+    label: Callable[[Any], Any] | None = None,
     on_episode: Callable[[PlayedEpisode], None] | None = None,
 ) -> list[PlayedEpisode]:
     """Play episode ``i`` from ``env.reset(seed=seeds[i])`` for every i, on ``envs``
     side by side; returns them in queue order. ``keep(i)``: keep episode i's steps
-    (observations included); ``on_episode`` is called as each one ends."""
+    (observations included); ``label(env)``: kept with each step, taken before it;
+    ``on_episode`` is called as each one ends."""
     pending = list(range(len(seeds)))
     done: dict[int, PlayedEpisode] = {}
     slots: list[tuple[PlayedEpisode, dict[str, Any]] | None] = [None] * len(envs)
@@ -93,14 +94,14 @@ def play_episodes(
         actions, infos = decide(batch, [slots[k][0].index for k in active])
         for row, k in enumerate(active):
             episode, obs = slots[k]
-            key = envs[k].get_wrapper_attr("state_key")() if state_keys else None
+            tag = label(envs[k]) if label is not None else None
             a = int(actions[row])
             nxt, reward, terminated, truncated, _ = quiet(lambda k=k, a=a: envs[k].step(a))
             episode.ret += float(reward)
             episode.length += 1
             if keep(episode.index):
                 episode.steps.append(Step(obs, a, float(reward), bool(terminated),
-                                          bool(truncated), infos[row], key))
+                                          bool(truncated), infos[row], tag))
             slots[k] = (episode, nxt)
             if terminated or truncated:
                 episode.final_obs = nxt

@@ -284,7 +284,8 @@ def collect_episodes(agent: Agent, runner: EpisodeRunner, state_keys: bool = Fal
         return action.cpu().tolist(), [(float(logprob[i]), float(value[i]), all_lp[i])
                                        for i in range(len(running))]
 
-    played = play_episodes(runner.envs, seeds, decide, state_keys=state_keys)
+    key = (lambda env: env.get_wrapper_attr("state_key")()) if state_keys else None
+    played = play_episodes(runner.envs, seeds, decide, label=key)
     n, t_max = runner.num_envs, max(ep.length for ep in played)
     num_actions = played[0].steps[0].info[2].numel()
     actions = torch.zeros(t_max, n, dtype=torch.long)
@@ -307,8 +308,8 @@ def collect_episodes(agent: Agent, runner: EpisodeRunner, state_keys: bool = Fal
             all_logprobs[t, col] = all_lp
             images[t, col] = st.obs["image"]
             texts[t][col] = st.obs["text"]
-            if st.key is not None:
-                keys[t, col] = _state_hash(st.key)
+            if st.label is not None:
+                keys[t, col] = _state_hash(st.label)
     groups = torch.arange(n) // runner.group_size
     return Rollout(
         obs={"image": images, "text": texts}, actions=actions, logprobs=logprobs,
