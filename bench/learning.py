@@ -14,6 +14,18 @@ The last line is one JSON object.
 
 ``--set NAME=VALUE`` overrides a PPO setting (a ``PPOConfig`` field) or a VLM setting (a
 ``VLMConfig`` field); runs are kept under ``--out`` (default: a temporary folder).
+
+Learning curves: ``--budgets 8192,32768,65536,131072`` trains ONE run per env and seed to
+the largest budget, checkpointing on the way, and evaluates the checkpoint at each budget
+(the first at or past it) against zero-shot on the same ``--episodes`` episodes; the
+CPU-minutes of a budget are the run's training time at that checkpoint (``elapsed_s`` of
+its metrics line). Each env's curve goes to ``OUT/ENV/curve.json``; ``--plot OUT [OUT
+...] --figure FILE`` draws the improvement (95% interval) against env steps and against
+CPU-minutes, one panel per env, one line per OUT (setting):
+
+    python bench/learning.py --env frozenlake --budgets 8192,32768,65536,131072 \
+        --threads 1 --out runs/curves/default
+    python bench/learning.py --plot runs/curves/default runs/curves/grpo --figure docs/curves.png
 """
 
 from __future__ import annotations
@@ -30,6 +42,8 @@ import tempfile
 import time
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 ENVS = ("frozenlake", "fetch", "gotoredballgrey")
 
@@ -89,7 +103,8 @@ def run_env(env: str, seeds: list[int], args: argparse.Namespace, ppo: dict[str,
             runs.start_training("vlm", env, config, run_dir, env_options={},
                                 agent_options=runs.agent_options("vlm", "default", vlm))
         train_s += time.perf_counter() - t0
-        steps += config.total_steps // config.batch_size * config.batch_size
+        lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+        steps += json.loads(lines[-1])["global_step"]
         agent, _ = runs.load_for_eval(run_dir / "final")
         t1 = time.perf_counter()
         with contextlib.redirect_stdout(io.StringIO()):
@@ -129,6 +144,105 @@ def run_env(env: str, seeds: list[int], args: argparse.Namespace, ppo: dict[str,
     }
 
 
+def run_curve(env: str, seeds: list[int], budgets: list[int], args: argparse.Namespace,
+              ppo: dict[str, Any], vlm: dict[str, Any], out: Path) -> dict[str, Any]:
+    """One run per seed to ``max(budgets)``, each budget's checkpoint against zero-shot."""
+    import math
+
+    from vlmagent import runs
+    from vlmagent.checkpoint import step_checkpoints
+    from vlmagent.fileio import write_json_atomic
+    from vlmagent.heldout import final_vs_start
+    from vlmagent.stats import paired_diff
+
+    every = math.gcd(*budgets)
+    pooled: dict[int, tuple[list[float], list[float]]] = {b: ([], []) for b in budgets}
+    minutes: dict[int, list[float]] = {b: [] for b in budgets}
+    at_step: dict[int, list[int]] = {b: [] for b in budgets}
+    for seed in seeds:
+        overrides = {**ppo, "seed": seed, "total_steps": max(budgets),
+                     "checkpoint_every": every, "final_eval_episodes": 0}
+        config = runs.ppo_config("vlm", "default", overrides)
+        run_dir = out / env / f"seed{seed}"
+        if not (run_dir / "final").is_dir():
+            with contextlib.redirect_stdout(io.StringIO()):  # BabyAI's "Sampling rejected"
+                if (run_dir / "config.json").is_file():
+                    runs.continue_training(run_dir)
+                else:
+                    runs.start_training("vlm", env, config, run_dir, env_options={},
+                                        agent_options=runs.agent_options("vlm", "default", vlm))
+        lines = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+        elapsed, offset, last = {}, 0.0, 0.0
+        for m in lines:  # elapsed_s restarts at a resume: add the earlier calls' time
+            now = float(m.get("elapsed_s") or 0.0)
+            if now < last:
+                offset += last
+            last = now
+            elapsed[m["global_step"]] = offset + now
+        ckpts = sorted([(int(p.name.split("-")[1]), p) for p in step_checkpoints(run_dir)])
+        ckpts.append((lines[-1]["global_step"], run_dir / "final"))
+        for b in budgets:
+            step, path = next((s_, p) for s_, p in ckpts if s_ >= b)
+            agent, _ = runs.load_for_eval(path)
+            with contextlib.redirect_stdout(io.StringIO()):
+                held = final_vs_start(agent, env, episodes=args.episodes, seed=seed)
+            pooled[b][0].extend(held.final.returns)
+            pooled[b][1].extend(held.baseline.returns)
+            minutes[b].append(elapsed.get(step, float("nan")) / 60)
+            at_step[b].append(step)
+            print(f"  {env} seed {seed} at {step} steps ({minutes[b][-1]:.1f} min): "
+                  f"{held.final.mean_return:.3f} vs zero-shot {held.baseline.mean_return:.3f} "
+                  f"({held.diff.mean_diff:+.3f}, t {held.diff.t:.2f})", flush=True)
+            del agent
+    points = []
+    for b in budgets:
+        d = paired_diff(*pooled[b])
+        points.append({"budget": b, "steps": float(np.mean(at_step[b])),
+                       "cpu_minutes": float(np.mean(minutes[b])), **d.to_dict()})
+    curve = {"env": env, "seeds": seeds, "episodes": args.episodes, "settings": args.set,
+             "points": points}
+    write_json_atomic(out / env / "curve.json", curve)
+    return curve
+
+
+def plot(outs: list[Path], figure: Path) -> None:
+    """The curves of ``outs`` (folders of ``ENV/curve.json``): improvement over zero-shot
+    with its 95% interval, against env steps (top) and CPU-minutes (bottom)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves = {o: {c.parent.name: json.loads(c.read_text()) for c in sorted(o.glob("*/curve.json"))}
+              for o in outs}
+    envs = sorted({e for c in curves.values() for e in c})
+    fig, axes = plt.subplots(2, len(envs), figsize=(4.2 * len(envs), 6.4), squeeze=False)
+    for col, env in enumerate(envs):
+        for o in outs:
+            if env not in curves[o]:
+                continue
+            pts = curves[o][env]["points"]
+            y = np.array([p["mean_diff"] for p in pts])
+            lo = y - np.array([p["ci95"][0] for p in pts])
+            hi = np.array([p["ci95"][1] for p in pts]) - y
+            for row, key in enumerate(("steps", "cpu_minutes")):
+                x = [p[key] for p in pts]
+                axes[row][col].errorbar(x, y, yerr=[lo, hi], marker="o", capsize=3,
+                                        label=o.name)
+        for row, xlabel in enumerate(("env steps", "CPU-minutes of training")):
+            ax = axes[row][col]
+            ax.axhline(0, color="grey", lw=0.8)
+            ax.axhline(0.10, color="grey", lw=0.8, ls=":")
+            ax.set_xlabel(xlabel)
+            ax.set_ylabel("return - zero-shot (95% CI)")
+            ax.set_title(env)
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    figure.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(figure, dpi=110)
+    print(f"wrote {figure}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", action="append", choices=ENVS, help="env (repeatable)")
@@ -138,7 +252,15 @@ def main() -> None:
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     parser.add_argument("--out", type=Path, default=None, help="keep runs here")
+    parser.add_argument("--budgets", default="", help="comma-separated env-step budgets: "
+                        "evaluate one run per seed at each (a learning curve)")
+    parser.add_argument("--plot", type=Path, nargs="+", help="draw the curves of these --out "
+                        "folders (no training)")
+    parser.add_argument("--figure", type=Path, default=Path("curves.png"))
     args = parser.parse_args()
+    if args.plot:
+        plot(args.plot, args.figure)
+        return
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     import torch
 
@@ -149,7 +271,16 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         out = args.out or Path(tmp)
         rows = []
+        budgets = sorted(int(b) for b in args.budgets.split(",") if b.strip())
         for env in args.env or ENVS:
+            if budgets:
+                curve = run_curve(env, seeds, budgets, args, ppo, vlm, out)
+                rows.append(curve)
+                for p in curve["points"]:
+                    print(f"{env} at {p['steps']:.0f} steps ({p['cpu_minutes']:.1f} min): "
+                          f"{p['mean_diff']:+.3f} (t {p['t']:.2f}, 95% CI [{p['ci95'][0]:+.3f}, "
+                          f"{p['ci95'][1]:+.3f}], n {p['n']})", flush=True)
+                continue
             row = run_env(env, seeds, args, ppo, vlm, out)
             rows.append(row)
             print(f"{env}: zero-shot {row['zeroshot']:.3f} -> final {row['final']:.3f}, "

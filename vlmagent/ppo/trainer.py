@@ -102,7 +102,7 @@ from vlmagent.ppo.runio import (
 
 #: metrics.jsonl keys that depend on wall-clock time or on the machine's load (differ
 #: between identical runs): steps/s, and the torch thread count (:mod:`vlmagent.threads`).
-TIMING_KEYS = ("sps", "threads")
+TIMING_KEYS = ("sps", "elapsed_s", "threads")
 #: Episodes of the closing held-out evaluation that ``train --html`` shows step by step.
 HTML_EPISODES = 5
 #: TensorBoard tags, CleanRL's names.
@@ -523,7 +523,9 @@ def train(
     processes), ``mean_return``/``std_return``/``success_rate``/``mean_length`` over the
     episodes that finished during the update's rollout (``null`` when none did), the
     losses and diagnostics averaged over its minibatches, ``lr``/``value_lr`` used, and
-    ``sps`` (steps per second since this call started; timing, see ``TIMING_KEYS``).
+    ``sps`` (steps per second since this call started), ``elapsed_s`` (seconds since this
+    call started) and ``threads`` (torch threads at the end of the update): timing, see
+    ``TIMING_KEYS``.
     ``html``: write the closing held-out evaluation's first episodes as an episode page.
     """
     out_dir = Path(out_dir)
@@ -806,6 +808,7 @@ def _train_loop(
                     "lr": lr_now,
                     "value_lr": value_lr_now if config.estimator.needs_critic else None,
                     "sps": int((counters["global_step"] - start_step) / elapsed),
+                    "elapsed_s": round(elapsed, 1),
                     "threads": torch.get_num_threads(),
                 })
                 log.metrics(last_metrics)
