@@ -205,6 +205,7 @@ def pretrain(
     from vlmagent.pretrain.corpus import CorpusConfig, iter_corpus
 
     quiet_libraries()
+    origin = provenance()  # the code that runs now (the checkout may change meanwhile)
     if cfg.steps < 1 or cfg.batch_size < 1 or cfg.samples < cfg.batch_size:
         raise VlmAgentError("pretraining needs steps >= 1 and samples >= batch size >= 1")
     t0 = time.perf_counter()
@@ -255,7 +256,7 @@ def pretrain(
         "tokenizer": {"split": cfg.tokenizer_split, "vocab_size_cap": cfg.vocab_size,
                       "min_frequency": cfg.tokenizer_min_frequency,
                       "vocab_size": len(processor.tokenizer)},
-        "provenance": provenance(),
+        "provenance": origin,
         "parameters": n_params,
         "corpus_seconds": round(t_corpus, 1),
         "train_seconds": round(time.perf_counter() - t1, 1),
