@@ -268,7 +268,12 @@ AGENT_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "paper": {},
         # The value loss stays out of the adapters: its gradient through the shared trunk
         # moved the policy in directions unrelated to return (see the "default" preset).
-        "default": {"detach_value": True},
+        # Adapters on the top layer only (issue 20): the update runs one layer of four
+        # (1.74x the env steps/s of every layer, 101 vs 58 on 1 thread); learning per
+        # CPU-minute was not worse (FrozenLake, 100 paired episodes, about 5 minutes:
+        # every layer -0.010 (t -0.3) at 16,384 steps, the top layer +0.000 (t 0.0) at
+        # 32,768; bench/learning.py --budgets). The paper preset keeps every layer.
+        "default": {"detach_value": True, "lora_layers": 1},
     },
 }
 
