@@ -11,8 +11,14 @@ with shared-prefix against full-forward scoring.
   in its own subprocess so the peak RSS (``ru_maxrss``) is its own; ``load_rss_mb`` is
   the peak before training (model loaded), ``peak_rss_mb`` after.
 
+- split: where the bundled model's time goes in the default VLM preset, per env: seconds
+  in rollouts (acting) and in updates (PPO epochs), and env steps/s, with the adapters on
+  every layer (``--lora-layers 0``, the paper's layout) and on the top layer only (the
+  default), each in its own subprocess.
+
 Run: ``python bench/ppo.py [--steps N] [--repeat R] [--vlm-steps N] [--vlm-size tiny|20m]
-[--no-vlm]``. The last line is one JSON object.
+[--no-vlm]``, or ``python bench/ppo.py --split [--split-steps 2048]``. The last line is one
+JSON object.
 """
 
 from __future__ import annotations
@@ -194,6 +200,57 @@ def vlm(steps: int, size: str) -> dict:
     return out
 
 
+def split_child(env: str, lora_layers: int, steps: int) -> dict:
+    """One default-preset VLM run of the bundled model in this process, timed by phase."""
+    import vlmagent.ppo.trainer as trainer
+    from vlmagent import runs
+
+    spent = {"rollout": 0.0, "update": 0.0}
+
+    def timed(name, fn):
+        def wrapper(*a, **k):
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                spent[name] += time.perf_counter() - t0
+        return wrapper
+
+    trainer.collect_rollout = timed("rollout", trainer.collect_rollout)
+    trainer.ppo_update = timed("update", trainer.ppo_update)
+    config = runs.ppo_config("vlm", "default", {"total_steps": steps, "final_eval_episodes": 0})
+    options = runs.agent_options("vlm", "default", {"lora_layers": lora_layers})
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        res = runs.start_training("vlm", env, config, Path(tmp) / "run", env_options={},
+                                  agent_options=options)
+        total = time.perf_counter() - t0
+    return {"env": env, "lora_layers": lora_layers, "steps": res.global_step,
+            "sps": res.last_metrics["sps"], "rollout_s": round(spent["rollout"], 1),
+            "update_s": round(spent["update"], 1), "total_s": round(total, 1)}
+
+
+def split(steps: int) -> list[dict]:
+    rows = []
+    for env in ("frozenlake", "fetch", "gotoredballgrey"):
+        for layers in (0, 1):
+            proc = subprocess.run(
+                [sys.executable, __file__, "--split-child", env, str(layers), str(steps),
+                 "--threads", str(torch.get_num_threads())],
+                capture_output=True, text=True, check=True,
+            )
+            rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+            print(f"split {rows[-1]}", flush=True)
+    print("| env | adapters | env steps/s | rollout s | update s | update share |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        where = "every layer" if r["lora_layers"] == 0 else f"top {r['lora_layers']}"
+        share = r["update_s"] / max(r["rollout_s"] + r["update_s"], 1e-9)
+        print(f"| {r['env']} | {where} | {r['sps']} | {r['rollout_s']} | {r['update_s']} "
+              f"| {share:.0%} |")
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=8192)
@@ -207,12 +264,29 @@ def main() -> None:
         help="torch threads (0: torch's default); 1 is steadier on a shared machine",
     )
     ap.add_argument("--child", nargs=3, metavar=("MODEL", "SCORING", "STEPS"))
+    ap.add_argument("--split", action="store_true", help="rollout vs update time per env")
+    ap.add_argument("--split-steps", type=int, default=2048)
+    ap.add_argument("--split-child", nargs=3, metavar=("ENV", "LORA_LAYERS", "STEPS"))
     args = ap.parse_args()
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.child:
         print(json.dumps(vlm_child(args.child[0], args.child[1], int(args.child[2]))))
+        return
+    if args.split_child:
+        import contextlib
+        import io
+
+        env, layers, steps = args.split_child
+        with contextlib.redirect_stdout(io.StringIO()):  # BabyAI's "Sampling rejected"
+            row = split_child(env, int(layers), int(steps))
+        print(json.dumps(row))
+        return
+    if args.split:
+        rows = split(args.split_steps)
+        print(json.dumps({"machine": f"{platform.machine()} {os.cpu_count()} cores",
+                          "torch_threads": torch.get_num_threads(), "split": rows}))
         return
 
     import accelerate  # noqa: F401  (one-time import cost is not PPO throughput)

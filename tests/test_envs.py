@@ -241,3 +241,26 @@ def test_bad_options_raise_user_errors(kwargs) -> None:
 def test_unknown_env_message_lists_known_names() -> None:
     with pytest.raises(VlmAgentError, match="frozenlake, fetch, gotoredballgrey"):
         make_env("frozen")
+
+
+@pytest.mark.parametrize("env_id", ["fetch", "gotoredballgrey", "MiniGrid-DoorKey-5x5-v0",
+                                    "BabyAI-Pickup-v0"])
+@pytest.mark.parametrize("size", [224, 100])
+def test_fast_minigrid_frames_equal_minigrids_own_render(env_id, size):
+    """The frames the env gives (MiniGridRenderer: the background kept per grid state, the
+    agent's cell pasted) are MiniGrid's Grid.render pixel for pixel, over random walks
+    that pick things up and open doors."""
+    from vlmagent.envs.wrappers import minigrid_frame
+
+    env = make_env(env_id, image_size=size, actions="native")
+    rng = np.random.default_rng(0)
+    frames = 0
+    for seed in range(3):
+        obs, _ = env.reset(seed=seed)
+        for _ in range(40):
+            assert np.array_equal(obs["image"], minigrid_frame(env.unwrapped, size))
+            frames += 1
+            obs, _, term, trunc, _ = env.step(int(rng.integers(env.action_space.n)))
+            if term or trunc:
+                break
+    assert frames > 40

@@ -27,7 +27,7 @@ import numpy as np
 from gymnasium import spaces
 
 from vlmagent.envs.describe import describe_frozenlake, describe_minigrid_env
-from vlmagent.envs.render import FrozenLakeRenderer
+from vlmagent.envs.render import FrozenLakeRenderer, MiniGridRenderer
 
 
 @dataclass(frozen=True)
@@ -65,10 +65,14 @@ def _minigrid_state(base: Any) -> bytes:
     return base.grid.encode().tobytes() + np.asarray(head, dtype=np.int16).tobytes()
 
 
+def _minigrid_renderer(size: int) -> Callable[[Any], np.ndarray]:
+    return MiniGridRenderer(size).render
+
+
 FROZENLAKE = World("frozenlake", _frozenlake_renderer, _describe_frozenlake, _frozenlake_state)
 MINIGRID = World(
     "minigrid",
-    lambda size: lambda base: minigrid_frame(base, size),
+    _minigrid_renderer,
     lambda base, last, names, fov: describe_minigrid_env(base, names),
     _minigrid_state,
 )
@@ -188,7 +192,8 @@ class RGBObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
 
 
 def minigrid_frame(base: Any, size: int) -> np.ndarray:
-    """Full-grid RGB frame of a MiniGridEnv, ``size`` x ``size``, without the view highlight."""
+    """Full-grid RGB frame of a MiniGridEnv, ``size`` x ``size``, without the view highlight,
+    by MiniGrid's own ``Grid.render`` (the reference :class:`MiniGridRenderer` matches)."""
     n = max(base.width, base.height)
     tile = -(-size // n)  # ceil: render at least as large, then shrink if needed
     img = base.grid.render(tile, base.agent_pos, base.agent_dir, highlight_mask=None)
