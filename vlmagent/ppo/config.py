@@ -243,7 +243,10 @@ PRESETS: dict[str, dict[str, PPOConfig]] = {
             num_steps=32,
             num_minibatches=8,
             grad_accum=1,
-            lr=1e-3,
+            # 3e-3 with the adapters on the top layer only (AGENT_PRESETS): the policy
+            # moves as far per update as with 1e-3 on every layer (exact KL, median over
+            # a run: 1.1e-4 against 8.6e-5; 1e-3 on the top layer: 8e-6, "hardly moved").
+            lr=3e-3,
             value_lr=5e-4,
             clip_per_group=True,
             adam_eps=1e-8,
