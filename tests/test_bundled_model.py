@@ -12,10 +12,10 @@ from vlmagent.models.loading import bundled_model_dir, load_model
 
 #: Episodes per benchmark (fixed evaluation seeds, seed 0), and whether the paired
 #: difference zero-shot - random must also exceed two standard errors. Measured on these
-#: seeds when the model was bundled: FrozenLake 0.80 vs 0.00 at 20 episodes (t = 8.7); GoToRedBallGrey
-#: 0.507 vs 0.391 at 80 (t = 2.7); Fetch 0.363 vs 0.244 at 40 (t = 1.3), but only t = 1.35
-#: at 200 episodes: on Fetch the edge is real in the mean and small, so the test asserts
-#: the mean only there.
+#: seeds when the model was bundled (2026-12-17): FrozenLake 0.85 vs 0.00 at 20 episodes
+#: (t = 10.4); GoToRedBallGrey 0.552 vs 0.391 at 80 (t = 3.4); Fetch 0.338 vs 0.244 at 40
+#: (t = 1.0), and t = 1.3 at 200 episodes: on Fetch the edge is real in the mean and small,
+#: so the test asserts the mean only there.
 EPISODES = {"frozenlake": (20, True), "fetch": (40, False), "gotoredballgrey": (80, True)}
 
 

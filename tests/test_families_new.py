@@ -180,10 +180,15 @@ def test_dry_run_on_the_published_configs_counts_the_real_model(name, cls, publi
     from transformers import AutoConfig
 
     directory = CONFIGS / name
-    res = CliRunner().invoke(app, ["train", "--env", "fetch", "--model", str(directory),
-                                   "--lora-targets", "language", "--dry-run", "--json"])
-    assert res.exit_code == 0, res.output
-    report = json.loads(res.output)
+
+    def dry_run(*extra):
+        res = CliRunner().invoke(app, ["train", "--env", "fetch", "--model", str(directory),
+                                       "--lora-targets", "language", "--dry-run", "--json",
+                                       *extra])
+        assert res.exit_code == 0, res.output
+        return json.loads(res.output)
+
+    report = dry_run("--lora-layers", "0")
     config = AutoConfig.from_pretrained(directory)
     with torch.device("meta"):
         model = getattr(transformers, cls)(config)
@@ -193,7 +198,10 @@ def test_dry_run_on_the_published_configs_counts_the_real_model(name, cls, publi
     text = config.get_text_config()
     head = getattr(text, "head_dim", None) or text.hidden_size // text.num_attention_heads
     h, q, kv = text.hidden_size, text.num_attention_heads * head, text.num_key_value_heads * head
-    assert report["lora_params"] == text.num_hidden_layers * 64 * ((h + q) + 2 * (h + kv))
+    per_layer = 64 * ((h + q) + 2 * (h + kv))
+    assert report["lora_params"] == text.num_hidden_layers * per_layer
+    # The default preset: the top layer only.
+    assert dry_run()["lora_params"] == per_layer
     with torch.device("meta"):
         head = ValueHead(h)
     assert report["value_head_params"] == sum(p.numel() for p in head.parameters())
