@@ -46,41 +46,36 @@ def oracle_distance(env) -> int:
 
 
 def play(agent, env_name: str, steps: int, seed: int, num_envs: int = 8) -> list[dict]:
-    """Finished episodes of the sampling agent: per step the reward, whether the action
-    was optimal (None where the oracle has no answer) and the action."""
+    """Finished episodes of the sampling agent (batches of ``num_envs`` episodes until
+    ``steps`` are taken): per step the reward, whether the action was optimal (None where
+    the oracle has no answer), the action and the oracle distance."""
     import torch
 
     from vlmagent.envs import make_env
+    from vlmagent.episodes import play_episodes
 
     envs = [make_env(env_name) for _ in range(num_envs)]
     rng = torch.Generator().manual_seed(seed)
-    next_seed = [seed * 100_000 + i for i in range(num_envs)]
-    obs, current = [], []
-    for i, env in enumerate(envs):
-        o, _ = env.reset(seed=next_seed[i])
-        next_seed[i] += num_envs
-        obs.append(o)
-        current.append({"rewards": [], "optimal": [], "actions": [], "distance": []})
-    episodes, taken = [], 0
+
+    def decide(batch, running):
+        probs = agent.action_probs(batch)
+        return ([int(torch.multinomial(probs[i], 1, generator=rng)) for i in range(len(running))],
+                [None] * len(running))
+
+    episodes, taken, first = [], 0, seed * 100_000
     while taken < steps:
-        probs = agent.action_probs({"image": np.stack([o["image"] for o in obs]),
-                                    "text": [o["text"] for o in obs]})
-        for i, env in enumerate(envs):
-            best = best_actions(env)
-            current[i]["distance"].append(oracle_distance(env))
-            a = int(torch.multinomial(probs[i], 1, generator=rng))
-            o, r, term, trunc, _ = env.step(a)
-            ep = current[i]
-            ep["rewards"].append(float(r))
-            ep["optimal"].append((a in best) if best else None)
-            ep["actions"].append(a)
-            taken += 1
-            if term or trunc:
-                episodes.append(ep)
-                current[i] = {"rewards": [], "optimal": [], "actions": [], "distance": []}
-                o, _ = env.reset(seed=next_seed[i])
-                next_seed[i] += num_envs
-            obs[i] = o
+        seeds = list(range(first, first + num_envs))
+        first += num_envs
+        for ep in play_episodes(envs, seeds, decide, observations=False,
+                                label=lambda env: (best_actions(env), oracle_distance(env))):
+            episodes.append({
+                "rewards": [st.reward for st in ep.steps],
+                "optimal": [(st.action in st.label[0]) if st.label[0] else None
+                            for st in ep.steps],
+                "actions": [st.action for st in ep.steps],
+                "distance": [st.label[1] for st in ep.steps],
+            })
+            taken += ep.length
     return episodes
 
 

@@ -44,36 +44,32 @@ def best_actions(env) -> list[int]:
 
 
 def collect(agent, env_name: str, states: int, seed: int) -> tuple[dict, list[list[int]]]:
-    """States visited by the (sampling) agent, with their optimal actions."""
+    """States visited by the (sampling) agent, with their optimal actions (batches of 8
+    episodes until ``states`` labelled states are seen)."""
     import torch
 
     from vlmagent.envs import make_env
+    from vlmagent.episodes import play_episodes
 
     n = 8
     envs = [make_env(env_name) for _ in range(n)]
     rng = torch.Generator().manual_seed(seed)
-    next_seed = [seed * 100_000 + i for i in range(n)]
-    obs = []
-    for i, env in enumerate(envs):
-        o, _ = env.reset(seed=next_seed[i])
-        next_seed[i] += n
-        obs.append(o)
+
+    def decide(batch, running):
+        probs = agent.action_probs(batch)
+        return ([int(torch.multinomial(probs[i], 1, generator=rng)) for i in range(len(running))],
+                [None] * len(running))
+
     images, texts, labels = [], [], []
+    first = seed * 100_000
     while len(texts) < states:
-        probs = agent.action_probs({"image": np.stack([o["image"] for o in obs]),
-                                    "text": [o["text"] for o in obs]})
-        for i, env in enumerate(envs):
-            best = best_actions(env)
-            if best:
-                images.append(obs[i]["image"])
-                texts.append(obs[i]["text"])
-                labels.append(best)
-            a = int(torch.multinomial(probs[i], 1, generator=rng))
-            o, _, term, trunc, _ = env.step(a)
-            if term or trunc:
-                o, _ = env.reset(seed=next_seed[i])
-                next_seed[i] += n
-            obs[i] = o
+        for ep in play_episodes(envs, list(range(first, first + n)), decide, label=best_actions):
+            for st in ep.steps:
+                if st.label:
+                    images.append(st.obs["image"])
+                    texts.append(st.obs["text"])
+                    labels.append(st.label)
+        first += n
     return {"image": np.stack(images[:states]), "text": texts[:states]}, labels[:states]
 
 

@@ -70,11 +70,12 @@ def play_episodes(
     keep: Callable[[int], bool] = lambda i: True,
     label: Callable[[Any], Any] | None = None,
     on_episode: Callable[[PlayedEpisode], None] | None = None,
+    observations: bool = True,
 ) -> list[PlayedEpisode]:
     """Play episode ``i`` from ``env.reset(seed=seeds[i])`` for every i, on ``envs``
     side by side; returns them in queue order. ``keep(i)``: keep episode i's steps
-    (observations included); ``label(env)``: kept with each step, taken before it;
-    ``on_episode`` is called as each one ends."""
+    (with their observations unless ``observations`` is False); ``label(env)``: kept with
+    each step, taken before it; ``on_episode`` is called as each one ends."""
     pending = list(range(len(seeds)))
     done: dict[int, PlayedEpisode] = {}
     slots: list[tuple[PlayedEpisode, dict[str, Any]] | None] = [None] * len(envs)
@@ -100,7 +101,8 @@ def play_episodes(
             episode.ret += float(reward)
             episode.length += 1
             if keep(episode.index):
-                episode.steps.append(Step(obs, a, float(reward), bool(terminated),
+                episode.steps.append(Step(obs if observations else None, a, float(reward),
+                                          bool(terminated),
                                           bool(truncated), infos[row], tag))
             slots[k] = (episode, nxt)
             if terminated or truncated:
