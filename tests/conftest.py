@@ -90,3 +90,25 @@ def loaded(tiny_model_dir):
         return cache[family]
 
     return get
+
+
+@pytest.fixture
+def two_processes(tmp_path):
+    """``two_processes(script_text, out_dir) -> CompletedProcess``: run a training script on
+    2 CPU processes with ``torch.distributed.run`` (gloo), one torch thread each."""
+    import subprocess
+    import sys
+
+    def run(script_text: str, out):
+        script = tmp_path / "ddp_train.py"
+        script.write_text(script_text)
+        env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        proc = subprocess.run(
+            [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node",
+             "2", str(script), str(out)],
+            capture_output=True, text=True, timeout=240, env=env,
+        )
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        return proc
+
+    return run

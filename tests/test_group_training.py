@@ -4,10 +4,7 @@ the guards (groups without signal dropped, no step on an update without signal),
 one-line errors."""
 
 import json
-import os
 import shutil
-import subprocess
-import sys
 import textwrap
 from dataclasses import replace
 from pathlib import Path
@@ -245,17 +242,9 @@ DDP_SCRIPT = textwrap.dedent(
 
 
 @pytest.mark.slow
-def test_two_processes_play_their_own_groups_and_stay_identical(tmp_path):
-    script = tmp_path / "ddp_train.py"
-    script.write_text(DDP_SCRIPT)
+def test_two_processes_play_their_own_groups_and_stay_identical(tmp_path, two_processes):
     out = tmp_path / "run"
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run(
-        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-         str(script), str(out)],
-        capture_output=True, text=True, timeout=240, env=env,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    two_processes(DDP_SCRIPT, out)
     ranks = [json.loads((out / f"rank{r}.json").read_text()) for r in (0, 1)]
     assert ranks[0]["final"] == ranks[1]["final"]
     assert ranks[0]["step"] == ranks[1]["step"] >= 150

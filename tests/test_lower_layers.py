@@ -18,17 +18,16 @@ from vlmagent.models.layers import adapter_start, decoder_layers
 from vlmagent.models.lora import apply_lora, lora_parameters, top_layer_targets
 from vlmagent.prompts import PromptBuilder
 from vlmagent.scoring import ActionScorer, merge_encoded
+from vlmagent.testing.tiny import TINY_FAMILIES
 
-FAMILIES = ["idefics", "idefics2", "idefics3", "smolvlm", "llava", "llama",
-            "qwen2_vl", "qwen2_5_vl", "qwen3_vl", "gemma3"]
+FAMILIES = list(TINY_FAMILIES)
 TEXTS = [
-    "I took action noop.\nI see:\n- a wall 1 step to my north",
+    "I took action move south.\nI see:\n- a trap 1 step to my east\n- the goal 3 steps to my "
+    "south-east",
     "Possible game actions are: move forward, pick up, move left, move right, move back.\n"
-    "My mission is: get a yellow key.\nI see:\n- a red key 1 step ahead of me\n"
-    "- a grey wall 1 step behind me\n- a red ball 4 steps ahead of me to the right\n"
-    "I am carrying nothing.",
-    "I took action move west.\nI see:\n- a trap 1 step to my south\n- the goal 9 steps to "
-    "my south-east",
+    "My mission is: go to the red ball.\nI see:\n- a grey box 2 steps ahead of me\n"
+    "- a red ball 5 steps behind me to the left\nI am carrying nothing.",
+    "I took action noop.\nI see:\n- a wall 1 step to my north\n- a wall 1 step to my west",
 ]
 ACTIONS = ["move forward", "pick up", "move left", "move back"]
 

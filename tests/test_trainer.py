@@ -3,10 +3,7 @@ after Ctrl-C), handles autoreset steps, and averages gradients over 2 processes.
 
 import copy
 import json
-import os
 import shutil
-import subprocess
-import sys
 import textwrap
 from dataclasses import replace
 from pathlib import Path
@@ -336,17 +333,9 @@ DDP_SCRIPT = textwrap.dedent(
 
 
 @pytest.mark.slow
-def test_two_processes_keep_identical_parameters(tmp_path):
-    script = tmp_path / "ddp_train.py"
-    script.write_text(DDP_SCRIPT)
+def test_two_processes_keep_identical_parameters(tmp_path, two_processes):
     out = tmp_path / "run"
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run(
-        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-         str(script), str(out)],
-        capture_output=True, text=True, timeout=240, env=env,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    two_processes(DDP_SCRIPT, out)
     ranks = [json.loads((out / f"rank{r}.json").read_text()) for r in (0, 1)]
     assert all(r["world"] == 2 and r["status"] == "completed" and r["step"] == 192 for r in ranks)
     assert ranks[0]["init"] != ranks[1]["init"]
