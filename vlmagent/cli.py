@@ -489,7 +489,8 @@ def _run_training(run: Callable[[Any], Any], json_: bool) -> Any:
         progress.update(
             task[0],
             completed=m["global_step"],
-            total=m["total_steps"],
+            # A batch of whole episodes may end a little past the planned steps.
+            total=max(m["total_steps"], m["global_step"]),
             sps=fmt(m.get("sps"), ".0f"),
             ret=fmt(m.get("mean_return"), ".3f"),
             succ=fmt(m.get("success_rate"), ".0%"),
