@@ -13,6 +13,9 @@ episode, and for the states where a fatal action exists measures its probability
 - gotoredballgrey: a failure timed out; there is no fatal action, so the measure is the
   probability of the oracle's optimal actions in the states of failed episodes.
 
+A timed-out episode's ``timed_out_revisits`` is the share of its steps taken from a place
+it had already acted from (a loop: near 1).
+
 With ``--checkpoint DIR`` (a trained run or one of its checkpoints) the trained policy is
 measured on the SAME states (the zero-shot episodes' observations), paired, and plays the
 same evaluation episodes itself. The last line is one JSON object.
@@ -44,7 +47,8 @@ def _labels(env: Any) -> dict[str, Any]:
     if hasattr(u, "desc") and hasattr(u, "s"):  # FrozenLake
         row, col = divmod(int(u.s), u.desc.shape[1])
         return {"fatal": list(oracle.frozenlake_trap_moves(u.desc, row, col)),
-                "best": list(oracle.frozenlake_best_actions(u.desc, row, col))}
+                "best": list(oracle.frozenlake_best_actions(u.desc, row, col)),
+                "where": (row, col)}
     task, targets = oracle.env_task(u)
     best = list(oracle.minigrid_best_actions(u.grid, u.agent_pos, u.agent_dir, targets, task))
     fatal = []
@@ -53,7 +57,8 @@ def _labels(env: Any) -> dict[str, Any]:
     pickable = ahead is not None and ahead.type in ("key", "ball", "box")
     if task == "pickup" and pickable and (fx, fy) not in set(map(tuple, targets)):
         fatal = [names.index("pick up")]
-    return {"fatal": fatal, "best": best}
+    where = (int(u.agent_pos[0]), int(u.agent_pos[1]), int(u.agent_dir))
+    return {"fatal": fatal, "best": best, "where": where}
 
 
 def classify(env_name: str, ep: Any) -> str:
@@ -65,6 +70,13 @@ def classify(env_name: str, ep: Any) -> str:
         return "timed out"
     return {"frozenlake": "fell into a trap", "fetch": "picked a wrong object"}.get(
         env_name, "ended without reward")
+
+
+def revisits(ep: Any) -> float:
+    """Share of an episode's steps taken from a place (cell, and heading in MiniGrid)
+    the agent had already acted from: 0 for a path, near 1 for a loop."""
+    seen = {st.label["where"] for st in ep.steps}
+    return 1.0 - len(seen) / len(ep.steps)
 
 
 def play(agent: Any, env_name: str, episodes: int, seed: int) -> list[Any]:
@@ -104,8 +116,10 @@ def measure(env_name: str, played: list[Any], states_probs: np.ndarray | None = 
             fatal, best = st.label["fatal"], st.label["best"]
             rows.append((kind, float(p[fatal].sum()) if fatal else None,
                          float(p[best].sum()) if best else None))
+    timed_out = [revisits(ep) for ep in played if classify(env_name, ep) == "timed out"]
     return {"classes": dict(classes), "most_common_failure": max(failures, key=failures.get)
-            if failures else None, "rows": rows}
+            if failures else None, "rows": rows,
+            "timed_out_revisits": float(np.mean(timed_out)) if timed_out else None}
 
 
 def probs_on(agent: Any, steps: list[Any], idx: list[int]) -> np.ndarray:
@@ -151,7 +165,8 @@ def main() -> None:
         base = measure(env_name, played)
         row: dict[str, Any] = {"env": env_name, "episodes": args.episodes,
                                "classes": base["classes"],
-                               "most_common_failure": base["most_common_failure"]}
+                               "most_common_failure": base["most_common_failure"],
+                               "timed_out_revisits": base["timed_out_revisits"]}
         steps = [st for ep in played for st in ep.steps]
         fatal_idx = [i for i, st in enumerate(steps) if st.label["fatal"]]
         failed_best = [i for i, (ep, st) in enumerate(
@@ -174,6 +189,7 @@ def main() -> None:
             row["p_optimal_diff"] = paired_diff(tb, zb).to_dict() if tb.size > 1 else None
             mine = measure(env_name, play(trained, env_name, args.episodes, args.seed))
             row["trained_classes"] = mine["classes"]
+            row["trained_timed_out_revisits"] = mine["timed_out_revisits"]
         out.append(row)
         print(json.dumps(row), flush=True)
     print(json.dumps({"machine": f"{platform.machine()} {os.cpu_count()} cores",

@@ -222,18 +222,21 @@ def plot(outs: list[Path], figure: Path) -> None:
             if env not in curves[o]:
                 continue
             pts = curves[o][env]["points"]
+            seeds = len(curves[o][env]["seeds"])
             y = np.array([p["mean_diff"] for p in pts])
             lo = y - np.array([p["ci95"][0] for p in pts])
             hi = np.array([p["ci95"][1] for p in pts]) - y
             for row, key in enumerate(("steps", "cpu_minutes")):
                 x = [p[key] for p in pts]
                 axes[row][col].errorbar(x, y, yerr=[lo, hi], marker="o", capsize=3,
-                                        label=o.name)
+                                        label=f"{o.name} ({seeds} seed{'s' * (seeds > 1)})")
         for row, xlabel in enumerate(("env steps", "CPU-minutes of training")):
             ax = axes[row][col]
             ax.axhline(0, color="grey", lw=0.8)
             ax.axhline(0.10, color="grey", lw=0.8, ls=":")
             ax.set_xlabel(xlabel)
+            if row == 0:
+                ax.set_xscale("log", base=2)
             ax.set_ylabel("return - zero-shot (95% CI)")
             ax.set_title(env)
             ax.legend(fontsize=7)
