@@ -218,18 +218,19 @@ def plot(outs: list[Path], figure: Path) -> None:
     envs = sorted({e for c in curves.values() for e in c})
     fig, axes = plt.subplots(2, len(envs), figsize=(4.2 * len(envs), 6.4), squeeze=False)
     for col, env in enumerate(envs):
-        for o in outs:
+        for k, o in enumerate(outs):  # one colour per folder, the same in every panel
             if env not in curves[o]:
                 continue
             pts = curves[o][env]["points"]
             seeds = len(curves[o][env]["seeds"])
+            label = f"{o.name} ({seeds} seed{'s' * (seeds > 1)})"
             y = np.array([p["mean_diff"] for p in pts])
             lo = y - np.array([p["ci95"][0] for p in pts])
             hi = np.array([p["ci95"][1] for p in pts]) - y
             for row, key in enumerate(("steps", "cpu_minutes")):
                 x = [p[key] for p in pts]
                 axes[row][col].errorbar(x, y, yerr=[lo, hi], marker="o", capsize=3,
-                                        label=f"{o.name} ({seeds} seed{'s' * (seeds > 1)})")
+                                        color=f"C{k}", label=label)
         for row, xlabel in enumerate(("env steps", "CPU-minutes of training")):
             ax = axes[row][col]
             ax.axhline(0, color="grey", lw=0.8)
