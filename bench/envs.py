@@ -6,6 +6,9 @@
   against MiniGrid's own ``RGBImgObsWrapper`` at the same image size (tile 28 -> 224 px)
   on native random actions (target: ratio >= 0.5).
 
+- minigrid frames: frames/s of ``MiniGridRenderer`` (the frame without the agent kept per
+  grid state) against MiniGrid's own ``Grid.render`` on the same Fetch states (224 px).
+
 Run: ``python bench/envs.py [--steps N]``; the last line is one JSON object.
 """
 
@@ -64,6 +67,26 @@ def main() -> None:
         RGBImgObsWrapper(gym.make("MiniGrid-Fetch-8x8-N3-v0"), tile_size=28), args.steps
     )
 
+    from vlmagent.envs.render import MiniGridRenderer
+
+    walk = gym.make("MiniGrid-Fetch-8x8-N3-v0").unwrapped
+    walk.reset(seed=0)
+    rng = np.random.default_rng(0)
+    renderer = MiniGridRenderer(224)
+    tile = -(-224 // max(walk.width, walk.height))
+    ours_s = theirs_s = 0.0
+    frames = max(200, args.steps // 5)
+    for _ in range(frames):  # the same state for both, interleaved
+        _, _, term, trunc, _ = walk.step(int(rng.integers(3)))  # turns and forward
+        if term or trunc:
+            walk.reset()
+        t0 = time.perf_counter()
+        renderer.render(walk)
+        t1 = time.perf_counter()
+        walk.grid.render(tile, walk.agent_pos, walk.agent_dir, highlight_mask=None)
+        ours_s += t1 - t0
+        theirs_s += time.perf_counter() - t1
+
     result = {
         "machine": f"{platform.machine()} {os.cpu_count()} cores",
         "frozenlake_steps_per_s": round(ours_fl, 1),
@@ -74,9 +97,13 @@ def main() -> None:
         "fetch_raw_rgbimg_steps_per_s": round(raw_fetch, 1),
         "fetch_ratio_vs_raw": round(ours_fetch / raw_fetch, 3),
         "fetch_target_met": ours_fetch / raw_fetch >= 0.5,
+        "minigrid_frames_per_s": round(frames / ours_s, 1),
+        "minigrid_grid_render_frames_per_s": round(frames / theirs_s, 1),
+        "minigrid_frame_speedup": round(theirs_s / ours_s, 2),
     }
     print(f"frozenlake: {ours_fl:,.0f} steps/s (pygame render: {pygame_fl:,.0f})")
     print(f"fetch:      {ours_fetch:,.0f} steps/s (raw RGBImgObsWrapper: {raw_fetch:,.0f})")
+    print(f"frames:     {frames / ours_s:,.0f} frames/s (Grid.render: {frames / theirs_s:,.0f})")
     print(json.dumps(result))
 
 

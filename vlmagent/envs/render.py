@@ -133,9 +133,9 @@ class FrozenLakeRenderer:
 
 class MiniGridRenderer:
     """MiniGrid full-grid frames, pixel for pixel what ``Grid.render`` draws without the
-    view highlight, about 10x faster.
+    view highlight, about 5x faster (``python bench/envs.py``).
 
-    ``Grid.render`` visits every cell in Python each frame (about 2.6 ms for an 8x8 grid
+    ``Grid.render`` visits every cell in Python each frame (about 0.4 ms for an 8x8 grid
     at 28 px a tile). The grid itself changes rarely (an object picked up, a door opened);
     the agent moves every step. So the frame without the agent is kept per grid state (the
     bytes of ``grid.encode()``, which also key MiniGrid's own tile cache) and each frame
