@@ -52,15 +52,12 @@ def play(agent, env_name: str, steps: int, seed: int, num_envs: int = 8) -> list
     import torch
 
     from vlmagent.envs import make_env
-    from vlmagent.episodes import play_episodes
+    from vlmagent.episodes import play_episodes, sampling
 
     envs = [make_env(env_name) for _ in range(num_envs)]
     rng = torch.Generator().manual_seed(seed)
 
-    def decide(batch, running):
-        probs = agent.action_probs(batch)
-        return ([int(torch.multinomial(probs[i], 1, generator=rng)) for i in range(len(running))],
-                [None] * len(running))
+    decide = sampling(agent, rng)
 
     episodes, taken, first = [], 0, seed * 100_000
     while taken < steps:

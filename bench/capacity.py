@@ -49,16 +49,13 @@ def collect(agent, env_name: str, states: int, seed: int) -> tuple[dict, list[li
     import torch
 
     from vlmagent.envs import make_env
-    from vlmagent.episodes import play_episodes
+    from vlmagent.episodes import play_episodes, sampling
 
     n = 8
     envs = [make_env(env_name) for _ in range(n)]
     rng = torch.Generator().manual_seed(seed)
 
-    def decide(batch, running):
-        probs = agent.action_probs(batch)
-        return ([int(torch.multinomial(probs[i], 1, generator=rng)) for i in range(len(running))],
-                [None] * len(running))
+    decide = sampling(agent, rng)
 
     images, texts, labels = [], [], []
     first = seed * 100_000

@@ -62,6 +62,19 @@ def quiet(fn: Callable[[], Any]) -> Any:
         return fn()
 
 
+def sampling(agent: Any, rng: Any) -> Decide:
+    """A ``decide`` for :func:`play_episodes` that samples every running env's action from
+    ``agent``'s policy with the one ``torch.Generator`` ``rng`` (no step info)."""
+    import torch
+
+    def decide(batch: dict[str, Any], running: list[int]) -> tuple[list[int], list[None]]:
+        probs = agent.action_probs(batch)
+        return ([int(torch.multinomial(probs[i], 1, generator=rng))
+                 for i in range(len(running))], [None] * len(running))
+
+    return decide
+
+
 def play_episodes(
     envs: Sequence[Any],
     seeds: Sequence[int],
