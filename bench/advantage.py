@@ -133,7 +133,7 @@ def main() -> None:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
     from vlmagent import runs
-    from vlmagent.ppo.trainer import seed_everything
+    from vlmagent.seeding import seed_everything
 
     seed_everything(args.seed)
     agent = runs.build_agent("vlm", args.env, {}, runs.agent_options("vlm", "default", {}),

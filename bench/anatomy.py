@@ -151,7 +151,8 @@ def main() -> None:
     args = ap.parse_args()
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from vlmagent.agents import make_agent
-    from vlmagent.checkpoint import latest_checkpoint, rebuild_agent
+    from vlmagent.checkpoint import rebuild_agent
+    from vlmagent.rundir import latest_checkpoint
     from vlmagent.stats import paired_diff
 
     envs = args.env

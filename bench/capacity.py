@@ -87,7 +87,7 @@ def main() -> None:
 
     from vlmagent import runs
     from vlmagent.heldout import final_vs_start
-    from vlmagent.ppo.trainer import seed_everything
+    from vlmagent.seeding import seed_everything
 
     opts = {}
     for pair in args.set:

@@ -30,6 +30,8 @@ GOALS = {1: 0.50, 2: 0.25}
 
 
 def run_job(mode: str, load: int, steps: int, extra: list[str]) -> dict[str, float]:
+    from vlmagent.rundir import RunDir
+
     hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(load)]
     try:
         time.sleep(1.0)
@@ -43,7 +45,7 @@ def run_job(mode: str, load: int, steps: int, extra: list[str]) -> dict[str, flo
             res = subprocess.run(cmd, capture_output=True, text=True, env=env)
             if res.returncode != 0:
                 sys.exit(f"train failed: {res.stderr.strip().splitlines()[-1:]}")
-            lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+            lines = [json.loads(x) for x in RunDir(out).metrics.read_text().splitlines()]
     finally:
         for h in hogs:
             h.kill()

@@ -81,7 +81,7 @@ def main() -> None:
     from vlmagent.agents import make_agent
     from vlmagent.envs import make_vec_env
     from vlmagent.ppo.rollout import EnvRunner, collect_rollout
-    from vlmagent.ppo.trainer import seed_everything
+    from vlmagent.seeding import seed_everything
 
     seed_everything(args.seed)
     agent = make_agent("vlm", env=args.env, model=args.model)

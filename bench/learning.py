@@ -85,6 +85,7 @@ def run_env(env: str, seeds: list[int], args: argparse.Namespace, ppo: dict[str,
             vlm: dict[str, Any], out: Path) -> dict[str, Any]:
     from vlmagent import runs
     from vlmagent.heldout import final_vs_start
+    from vlmagent.rundir import RESULT, RunDir
     from vlmagent.stats import paired_diff
 
     finals: list[float] = []
@@ -103,9 +104,9 @@ def run_env(env: str, seeds: list[int], args: argparse.Namespace, ppo: dict[str,
             runs.start_training("vlm", env, config, run_dir, env_options={},
                                 agent_options=runs.agent_options("vlm", "default", vlm))
         train_s += time.perf_counter() - t0
-        lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+        lines = RunDir(run_dir).metrics.read_text().splitlines()
         steps += json.loads(lines[-1])["global_step"]
-        agent, _ = runs.load_for_eval(run_dir / "final")
+        agent, _ = runs.load_for_eval(RunDir(run_dir).final)
         t1 = time.perf_counter()
         with contextlib.redirect_stdout(io.StringIO()):
             held = final_vs_start(agent, env, episodes=args.episodes, seed=seed)
@@ -113,10 +114,10 @@ def run_env(env: str, seeds: list[int], args: argparse.Namespace, ppo: dict[str,
         from vlmagent.fileio import write_json_atomic
 
         model = runs.agent_model(agent)
-        write_json_atomic(out / env / f"eval-seed{seed}" / "result.json", runs.result_row(
+        write_json_atomic(out / env / f"eval-seed{seed}" / RESULT, runs.result_row(
             "eval", env, "vlm", model, seed, False, held.final,
-            checkpoint=str((run_dir / "final").resolve()), global_step=config.total_steps))
-        write_json_atomic(out / env / f"zeroshot-seed{seed}" / "result.json", runs.result_row(
+            checkpoint=str(RunDir(run_dir).final.resolve()), global_step=config.total_steps))
+        write_json_atomic(out / env / f"zeroshot-seed{seed}" / RESULT, runs.result_row(
             "zeroshot", env, "vlm", model, seed, False, held.baseline))
         finals += held.final.returns
         starts += held.baseline.returns
@@ -150,9 +151,9 @@ def run_curve(env: str, seeds: list[int], budgets: list[int], args: argparse.Nam
     import math
 
     from vlmagent import runs
-    from vlmagent.checkpoint import step_checkpoints
     from vlmagent.fileio import write_json_atomic
     from vlmagent.heldout import final_vs_start
+    from vlmagent.rundir import RunDir
     from vlmagent.stats import paired_diff
 
     every = math.gcd(*budgets)
@@ -164,14 +165,15 @@ def run_curve(env: str, seeds: list[int], budgets: list[int], args: argparse.Nam
                      "checkpoint_every": every, "final_eval_episodes": 0}
         config = runs.ppo_config("vlm", "default", overrides)
         run_dir = out / env / f"seed{seed}"
-        if not (run_dir / "final").is_dir():
+        run = RunDir(run_dir)
+        if not run.final.is_dir():
             with contextlib.redirect_stdout(io.StringIO()):  # BabyAI's "Sampling rejected"
-                if (run_dir / "config.json").is_file():
+                if run.is_run:
                     runs.continue_training(run_dir)
                 else:
                     runs.start_training("vlm", env, config, run_dir, env_options={},
                                         agent_options=runs.agent_options("vlm", "default", vlm))
-        lines = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+        lines = [json.loads(x) for x in run.metrics.read_text().splitlines()]
         elapsed, offset, last = {}, 0.0, 0.0
         for m in lines:  # elapsed_s restarts at a resume: add the earlier calls' time
             now = float(m.get("elapsed_s") or 0.0)
@@ -179,8 +181,8 @@ def run_curve(env: str, seeds: list[int], budgets: list[int], args: argparse.Nam
                 offset += last
             last = now
             elapsed[m["global_step"]] = offset + now
-        ckpts = sorted([(int(p.name.split("-")[1]), p) for p in step_checkpoints(run_dir)])
-        ckpts.append((lines[-1]["global_step"], run_dir / "final"))
+        ckpts = sorted([(int(p.name.split("-")[1]), p) for p in run.steps()])
+        ckpts.append((lines[-1]["global_step"], run.final))
         for b in budgets:
             step, path = next((s_, p) for s_, p in ckpts if s_ >= b)
             agent, _ = runs.load_for_eval(path)

@@ -53,7 +53,8 @@ def cnn_config(steps: int):
 def ours(steps: int, image_size: int) -> float:
     from vlmagent.agents.cnn import CNNAgent
     from vlmagent.envs import action_names
-    from vlmagent.ppo.trainer import seed_everything, train
+    from vlmagent.ppo.trainer import train
+    from vlmagent.seeding import seed_everything
 
     config = cnn_config(steps)
     with tempfile.TemporaryDirectory() as tmp:
@@ -68,7 +69,7 @@ def cleanrl(steps: int, image_size: int) -> float:
     """CleanRL's ppo.py loop, inline, on the same env and network."""
     from vlmagent.agents.cnn import CNNAgent
     from vlmagent.envs import action_names, make_vec_env
-    from vlmagent.ppo.trainer import seed_everything
+    from vlmagent.seeding import seed_everything
 
     args = cnn_config(steps)
     t0 = time.perf_counter()
@@ -162,7 +163,8 @@ def vlm_child(model_dir: str, scoring: str, steps: int) -> dict:
     """One VLM PPO run in this process; returns its figures."""
     from vlmagent.agents import make_agent
     from vlmagent.ppo.config import preset
-    from vlmagent.ppo.trainer import seed_everything, train
+    from vlmagent.ppo.trainer import train
+    from vlmagent.seeding import seed_everything
 
     seed_everything(0)
     agent = make_agent("vlm", env=VLM_ENV, env_options={"image_size": 32}, model=model_dir,

@@ -34,6 +34,8 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def run_main_job(source: Path, steps: int | None, extra: list[str]) -> dict:
+    from vlmagent.rundir import RunDir
+
     """``vlmagent train --env fetch`` of the package in ``source``; its figures."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
@@ -47,7 +49,7 @@ def run_main_job(source: Path, steps: int | None, extra: list[str]) -> dict:
         wall = time.perf_counter() - t0
         if res.returncode != 0:
             sys.exit(f"train failed ({source}): {res.stderr.strip().splitlines()[-1:]}")
-        lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+        lines = [json.loads(x) for x in RunDir(out).metrics.read_text().splitlines()]
     last = lines[-1]
     return {"total_steps": last["global_step"], "steps_per_s": last["sps"],
             "wall_s": round(wall, 1), "final_mean_return": last["mean_return"]}

@@ -133,6 +133,7 @@ def check_ppo(model_dir: Path, work: Path) -> dict[str, Any]:
     from vlmagent.evaluate import evaluate
     from vlmagent.ppo.config import preset
     from vlmagent.ppo.trainer import resume, train
+    from vlmagent.rundir import RunDir
 
     agent = build_agent(model_dir, "4bit")
     config = replace(preset("default", "vlm"), num_envs=2, num_steps=8, total_steps=32,
@@ -141,8 +142,8 @@ def check_ppo(model_dir: Path, work: Path) -> dict[str, Any]:
     with contextlib.redirect_stdout(io.StringIO()):
         first = train(agent, ENV, config, run)
         done = resume(run, total_steps=48)
-        stats = evaluate(rebuild_agent(run / "final"), ENV, episodes=2, seed=0)
-    lines = (run / "metrics.jsonl").read_text().splitlines()
+        stats = evaluate(rebuild_agent(RunDir(run).final), ENV, episodes=2, seed=0)
+    lines = RunDir(run).metrics.read_text().splitlines()
     return {"ok": first.status == "completed" and done.global_step == 48 and len(lines) == 3
             and stats.episodes == 2,
             "updates": len(lines), "eval_mean_return": stats.mean_return}
@@ -203,6 +204,8 @@ def _dry_run_estimate(model_dir: Path, mode: str, config: Any) -> float | None:
 
 
 def check_accelerate(model_dir: Path, work: Path) -> dict[str, Any]:
+    from vlmagent.rundir import RunDir
+
     out = work / "acc-run"
     cmd = [sys.executable, "-m", "accelerate.commands.launch", "--num_processes", "1",
            *(["--cpu"] if DEVICE["name"] == "cpu" else []), "-m", "vlmagent", "train",
@@ -211,7 +214,7 @@ def check_accelerate(model_dir: Path, work: Path) -> dict[str, Any]:
            "--out", str(out), "--json"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=180,
                           env={**os.environ, "HF_HUB_OFFLINE": "1"})
-    ok = proc.returncode == 0 and (out / "final").is_dir()
+    ok = proc.returncode == 0 and RunDir(out).final.is_dir()
     row: dict[str, Any] = {"ok": ok, "returncode": proc.returncode}
     if not ok:
         row["stderr_tail"] = proc.stderr[-800:]

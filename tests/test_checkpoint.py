@@ -13,12 +13,12 @@ from vlmagent.checkpoint import (
     INFO_FILE,
     STATE_FILE,
     atomic_directory,
-    latest_checkpoint,
     load_checkpoint,
     rebuild_agent,
     save_checkpoint,
 )
 from vlmagent.errors import VlmAgentError
+from vlmagent.rundir import latest_checkpoint
 
 ACTIONS = ["move forward", "pick up", "move left", "move right", "move back"]
 META = {"env": "MiniGrid-Empty-5x5-v0", "env_options": {"image_size": 40}, "global_step": 128}

@@ -24,9 +24,9 @@ from vlmagent.ppo.trainer import (
     ppo_update,
     resume,
     rollout_advantages,
-    seed_everything,
     train,
 )
+from vlmagent.seeding import seed_everything
 
 SMALL = {"image_size": 40}
 
@@ -223,7 +223,9 @@ DDP_SCRIPT = textwrap.dedent(
     from vlmagent.agents.cnn import CNNAgent
     from vlmagent.envs import action_names
     from vlmagent.ppo.config import preset
-    from vlmagent.ppo.trainer import make_accelerator, seed_everything, train
+    from vlmagent.ppo.trainer import train
+    from vlmagent.ppo.distributed import make_accelerator
+    from vlmagent.seeding import seed_everything
 
     out = Path(sys.argv[1])
     acc = make_accelerator()

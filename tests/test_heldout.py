@@ -11,7 +11,7 @@ from vlmagent.agents import make_agent
 from vlmagent.envs import make_vec_env
 from vlmagent.evaluate import evaluate
 from vlmagent.heldout import baseline_key, final_vs_start
-from vlmagent.ppo.trainer import seed_everything
+from vlmagent.seeding import seed_everything
 
 ENV = "MiniGrid-Empty-5x5-v0"
 OPTIONS = {"image_size": 32}

@@ -15,7 +15,8 @@ from vlmagent.ppo.advantages import Advantages
 from vlmagent.ppo.config import preset
 from vlmagent.ppo.gae import compute_gae
 from vlmagent.ppo.rollout import EnvRunner, Rollout, collect_rollout
-from vlmagent.ppo.trainer import ppo_update, seed_everything
+from vlmagent.ppo.trainer import ppo_update
+from vlmagent.seeding import seed_everything
 
 ENV = "MiniGrid-Empty-5x5-v0"
 OPTIONS = {"image_size": 32}

@@ -20,7 +20,8 @@ from vlmagent.envs import action_names
 from vlmagent.errors import VlmAgentError
 from vlmagent.ppo.config import preset
 from vlmagent.ppo.runio import RunLock, truncate_jsonl
-from vlmagent.ppo.trainer import TIMING_KEYS, resume, seed_everything, train
+from vlmagent.ppo.trainer import TIMING_KEYS, resume, train
+from vlmagent.seeding import seed_everything
 
 EMPTY = "MiniGrid-Empty-5x5-v0"
 SMALL = {"image_size": 40}
@@ -209,7 +210,7 @@ def test_a_truncated_checkpoint_file_is_one_line(tmp_path, name):
 
 
 def test_a_damaged_old_checkpoint_is_skipped_with_a_warning(tmp_path, capsys):
-    from vlmagent.checkpoint import latest_checkpoint
+    from vlmagent.rundir import latest_checkpoint
 
     run = tmp_path / "run"
     train(agent(), EMPTY, config(checkpoint_every=64), run, env_options=SMALL)
@@ -269,7 +270,8 @@ from vlmagent.agents.cnn import CNNAgent
 from vlmagent.envs import action_names
 from vlmagent.errors import VlmAgentError
 from vlmagent.ppo.config import preset
-from vlmagent.ppo.trainer import seed_everything, train
+from vlmagent.ppo.trainer import train
+from vlmagent.seeding import seed_everything
 seed_everything(3)
 agent = CNNAgent(action_names("{env}"), image_size=40, hidden_size=32)
 config = replace(preset("default", "cnn"), num_envs=2, num_steps=32, total_steps=256,
@@ -292,7 +294,7 @@ def test_a_full_disk_is_one_line_and_keeps_the_last_good_checkpoint(tmp_path):
     import subprocess
     import sys
 
-    from vlmagent.checkpoint import latest_checkpoint
+    from vlmagent.rundir import latest_checkpoint
 
     script = tmp_path / "full.py"
     # The CNN's weights file is ~100 kB: the first checkpoint's fits, a larger write not.

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import typing
 from dataclasses import dataclass, field
 from typing import Any
 
+import pytest
 import typer
 from typer.testing import CliRunner
 
@@ -14,7 +16,7 @@ from vlmagent.agents.config import CNNConfig, VLMConfig
 from vlmagent.cli import app
 from vlmagent.envs.config import EnvConfig
 from vlmagent.ppo.config import PPOConfig, preset
-from vlmagent.settings import OptionGroup, cli, field_docs, with_options
+from vlmagent.settings import OptionGroup, cli, field_docs, section, with_options
 
 runner = CliRunner()
 
@@ -73,6 +75,84 @@ def test_field_docs_are_the_help() -> None:
                                "limit": "An optional limit."}
     for cls in (PPOConfig, VLMConfig, CNNConfig, EnvConfig):
         assert set(field_docs(cls)) == {f.name for f in dataclasses.fields(cls)}, cls
+
+
+@section("speed")
+@dataclass(frozen=True)
+class Speed:
+    rate: float = 0.5
+    """How fast."""
+    burst: bool = False
+    """Sprint."""
+
+
+@section("size")
+@dataclass(frozen=True)
+class Size:
+    width: int = 3
+    """How wide."""
+
+
+@dataclass(frozen=True)
+class Composed(Size, Speed):
+    """Sections composed by inheritance: flat fields, help from the declaring class."""
+
+
+@dataclass(frozen=True)
+class Sprinter(Speed):
+    burst: bool = True
+    """Sprint by default."""
+
+
+@dataclass(frozen=True)
+class Unsectioned(Composed):
+    extra: int = 0
+    """Declared in a class without a section."""
+
+
+def _panels(group: OptionGroup) -> dict[str, str | None]:
+    return {p.name: typing.get_args(p.annotation)[1].rich_help_panel
+            for p in group.parameters()}
+
+
+def test_inherited_fields_keep_their_docs_and_their_sections_panels() -> None:
+    assert [f.name for f in dataclasses.fields(Composed)] == ["rate", "burst", "width"]
+    assert field_docs(Composed) == {"rate": "How fast.", "burst": "Sprint.", "width": "How wide."}
+    assert field_docs(Sprinter) == {"rate": "How fast.", "burst": "Sprint by default."}
+    # One panel for the whole group unless it asks for the sections ...
+    assert set(_panels(OptionGroup("c", Composed, panel="Toy")).values()) == {"Toy"}
+    # ... and then each field's panel is the section of the class that declares it.
+    assert _panels(OptionGroup("c", Composed, panel="Toy: {section}")) == {
+        "rate": "Toy: speed", "burst": "Toy: speed", "width": "Toy: size"}
+    with pytest.raises(TypeError, match="Unsectioned, which declares Unsectioned.extra, "
+                                        "names no section"):
+        OptionGroup("u", Unsectioned, panel="Toy: {section}").parameters()
+    seen: list[dict[str, Any]] = []
+    toy_cli = typer.Typer()
+
+    @toy_cli.command()
+    @with_options(OptionGroup("c", Composed, panel="Toy: {section}"))
+    def run(c: dict[str, Any]) -> None:
+        seen.append(c)
+
+    res = runner.invoke(toy_cli, ["--help"], env={"COLUMNS": "120"})
+    assert res.exit_code == 0
+    assert "Toy: speed" in res.output and "Toy: size" in res.output
+    assert res.output.index("--burst") < res.output.index("Toy: size") < res.output.index(
+        "--width")
+    assert runner.invoke(toy_cli, ["--width", "5", "--no-burst"]).exit_code == 0
+    assert seen == [{"burst": False, "width": 5}]
+
+
+def test_every_ppo_setting_sits_in_a_section() -> None:
+    """So ``panel="PPO: {section}"`` can show the PPO options concern by concern."""
+    panels = _panels(OptionGroup("ppo", PPOConfig, panel="PPO: {section}"))
+    assert set(panels) == {f.name for f in dataclasses.fields(PPOConfig)}
+    assert list(dict.fromkeys(panels.values())) == [
+        "PPO: rollout", "PPO: advantages", "PPO: loss", "PPO: optimization",
+        "PPO: evaluation", "PPO: checkpoints"]
+    assert (panels["seed"], panels["lr"], panels["checkpoint_every"]) == (
+        "PPO: rollout", "PPO: optimization", "PPO: checkpoints")
 
 
 def test_train_has_an_option_for_every_setting() -> None:

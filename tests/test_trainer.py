@@ -22,7 +22,8 @@ from vlmagent.ppo.advantages import Advantages
 from vlmagent.ppo.config import PPOConfig, preset
 from vlmagent.ppo.gae import compute_gae
 from vlmagent.ppo.rollout import EnvRunner, collect_rollout
-from vlmagent.ppo.trainer import TIMING_KEYS, ppo_update, resume, seed_everything, train
+from vlmagent.ppo.trainer import TIMING_KEYS, ppo_update, resume, train
+from vlmagent.seeding import seed_everything
 
 EMPTY = "MiniGrid-Empty-5x5-v0"
 SMALL = {"image_size": 40}
@@ -313,7 +314,9 @@ DDP_SCRIPT = textwrap.dedent(
     from vlmagent.agents.cnn import CNNAgent
     from vlmagent.envs import action_names
     from vlmagent.ppo.config import preset
-    from vlmagent.ppo.trainer import make_accelerator, seed_everything, train
+    from vlmagent.ppo.trainer import train
+    from vlmagent.ppo.distributed import make_accelerator
+    from vlmagent.seeding import seed_everything
 
     out = Path(sys.argv[1])
     acc = make_accelerator()

@@ -13,7 +13,8 @@ from vlmagent.agents import make_agent
 from vlmagent.checkpoint import load_checkpoint, rebuild_agent
 from vlmagent.envs import make_vec_env
 from vlmagent.ppo.config import preset
-from vlmagent.ppo.trainer import TIMING_KEYS, resume, seed_everything, train
+from vlmagent.ppo.trainer import TIMING_KEYS, resume, train
+from vlmagent.seeding import seed_everything
 
 ENV = "MiniGrid-Empty-5x5-v0"
 OPTIONS = {"image_size": 32}

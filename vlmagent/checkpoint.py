@@ -1,6 +1,6 @@
 """Checkpoint directories: the agent's weights, ``vlmagent.json`` and ``trainer_state.pt``.
 
-Layout of one checkpoint (``DIR/checkpoints/step-N/`` or ``DIR/final/``)::
+Layout of one checkpoint (a run's ``final/`` or ``checkpoints/step-N/``: :mod:`vlmagent.rundir`)::
 
     <weights>            whatever ``agent.save_weights`` writes: a LoRA adapter
                          (adapter_config.json, adapter_model.safetensors) and
@@ -22,9 +22,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import re
 import shutil
-import sys
 import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -39,7 +37,6 @@ from vlmagent.errors import VlmAgentError
 FORMAT_VERSION = 1
 INFO_FILE = "vlmagent.json"
 STATE_FILE = "trainer_state.pt"
-_STEP_DIR = re.compile(r"^step-(\d+)$")
 
 
 @dataclass(frozen=True)
@@ -102,6 +99,21 @@ def _fsync_dir(path: Path) -> None:
             os.close(fd)
 
 
+_TMP, _OLD = ".tmp-", ".old-"
+
+
+def is_leftover(path: Path) -> bool:
+    """A folder :func:`atomic_directory` left behind when its process was killed (the new
+    one half-written, or the old one not yet deleted)."""
+    name = Path(path).name
+    return name.startswith(".") and (_TMP in name or _OLD in name)
+
+
+def is_checkpoint(path: Path) -> bool:
+    """A complete checkpoint folder (its ``vlmagent.json`` is written last)."""
+    return (Path(path) / INFO_FILE).is_file()
+
+
 @contextlib.contextmanager
 def atomic_directory(target: Path) -> Iterator[Path]:
     """Yield a temporary directory that becomes ``target`` when the block succeeds.
@@ -113,13 +125,13 @@ def atomic_directory(target: Path) -> Iterator[Path]:
     target = Path(target)
     target.parent.mkdir(parents=True, exist_ok=True)
     tag = f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
-    tmp = target.parent / f".{target.name}.tmp-{tag}"
+    tmp = target.parent / f".{target.name}{_TMP}{tag}"
     tmp.mkdir()
     try:
         yield tmp
         _fsync_tree(tmp)
         if target.exists():
-            old = target.parent / f".{target.name}.old-{tag}"
+            old = target.parent / f".{target.name}{_OLD}{tag}"
             os.rename(target, old)
             os.rename(tmp, target)
             shutil.rmtree(old, ignore_errors=True)
@@ -173,7 +185,7 @@ def load_checkpoint(directory: Path) -> Checkpoint:
     if not path.is_dir():
         raise VlmAgentError(f"checkpoint {path} is not a directory")
     info_path = path / INFO_FILE
-    if not info_path.is_file():
+    if not is_checkpoint(path):
         raise VlmAgentError(f"{path} is not a vlmagent checkpoint (no {INFO_FILE})")
     try:
         info = json.loads(info_path.read_text())
@@ -252,45 +264,3 @@ def agent_from_description(description: dict[str, Any], env: str | None,
             f"the rebuilt agent has {agent.action_names}"
         )
     return agent
-
-
-def step_checkpoints(run_dir: Path) -> list[Path]:
-    """``run_dir/checkpoints/step-N`` directories, by increasing N."""
-    root = Path(run_dir) / "checkpoints"
-    if not root.is_dir():
-        return []
-    found = [
-        (int(m.group(1)), p)
-        for p in root.iterdir()
-        if (m := _STEP_DIR.match(p.name)) and p.is_dir()
-    ]
-    return [p for _n, p in sorted(found)]
-
-
-def latest_checkpoint(run_dir: Path) -> Checkpoint:
-    """The resumable checkpoint of a run directory with the largest global step
-    (``final/`` wins a tie). ``run_dir`` may also be a checkpoint directory itself."""
-    run_dir = Path(run_dir)
-    if (run_dir / INFO_FILE).is_file():
-        return load_checkpoint(run_dir)
-    if run_dir.exists() and not run_dir.is_dir():
-        raise VlmAgentError(f"{run_dir} is a file, not a run or checkpoint folder")
-    if not run_dir.is_dir():
-        raise VlmAgentError(f"run directory {run_dir} does not exist")
-    candidates = [*step_checkpoints(run_dir)]
-    if (run_dir / "final" / INFO_FILE).is_file():
-        candidates.append(run_dir / "final")
-    best: Checkpoint | None = None
-    for path in candidates:
-        try:
-            ckpt = load_checkpoint(path)
-        except VlmAgentError as exc:  # one damaged checkpoint must not block the others
-            print(f"warning: skipping damaged checkpoint {path}: {exc}", file=sys.stderr)
-            continue
-        if ckpt.resumable and (best is None or ckpt.global_step >= best.global_step):
-            best = ckpt
-    if best is None:
-        raise VlmAgentError(
-            f"{run_dir} has no resumable checkpoint (checkpoints/step-N/ or final/)"
-        )
-    return best

@@ -104,7 +104,7 @@ def root(
 # Generated from the config dataclasses; each command receives the settings the user gave.
 ENV_OPTIONS = OptionGroup("env_opts", EnvConfig, panel="Environment")
 VLM_OPTIONS = OptionGroup("vlm", VLMConfig, panel="VLM policy")
-PPO_OPTIONS = OptionGroup("ppo", PPOConfig, panel="PPO (default: the preset's value)",
+PPO_OPTIONS = OptionGroup("ppo", PPOConfig, panel="PPO: {section} (default: the preset's value)",
                           show_default=False)
 CNN_OPTIONS = OptionGroup("cnn", CNNConfig, panel="CNN policy", prefix="cnn")
 
@@ -424,7 +424,6 @@ def train(
     """Train a VLM (LoRA adapters + value head) or a CNN agent with PPO."""
     from vlmagent import runs
 
-    _check_html(html)
     if resume is not None:
         result = _run_training(
             lambda cb: runs.continue_training(resume, total_steps=ppo.get("total_steps"),
@@ -440,9 +439,6 @@ def train(
     _, env = resolve(env)
     env_opts = env_options(env_opts)
     config = runs.ppo_config(agent, preset, ppo)
-    if html is not None and config.final_eval_episodes < 1 and not dry_run:
-        raise VlmAgentError("--html shows the closing held-out evaluation: it needs "
-                            "--final-eval-episodes of at least 1")
     opts = runs.agent_options(agent, preset, vlm) if agent == "vlm" else cnn
     if dry_run:
         if agent == "vlm":

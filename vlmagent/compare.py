@@ -50,15 +50,15 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from vlmagent.errors import VlmAgentError
+from vlmagent.rundir import CONFIG as CONFIG_FILE
+from vlmagent.rundir import EVALS as EVAL_FILE
+from vlmagent.rundir import METRICS as METRICS_FILE
+from vlmagent.rundir import RESULT as RESULT_FILE
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
     from rich.table import Table
 
-CONFIG_FILE = "config.json"
-METRICS_FILE = "metrics.jsonl"
-EVAL_FILE = "eval.jsonl"
-RESULT_FILE = "result.json"
 SOURCES = ("metrics", "eval")
 
 # Legend order and colours of the paper's four agents; any other label comes after them

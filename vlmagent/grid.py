@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from vlmagent.errors import VlmAgentError
+from vlmagent.rundir import RunDir, has_result
 
 GRID_AGENTS = ("vlm", "zeroshot", "cnn", "random")
 
@@ -57,12 +58,11 @@ class Cell:
         """``done``, ``evaluate`` (trained, final policy not evaluated yet), ``resume`` (a
         train run with checkpoints but no final), or ``new``."""
         if self.trains:
-            if (self.path / "final" / "vlmagent.json").is_file():
-                return "done" if (self.eval_path / "result.json").is_file() else "evaluate"
-            if (self.path / "checkpoints").is_dir() and any((self.path / "checkpoints").iterdir()):
-                return "resume"
-            return "new"
-        return "done" if (self.path / "result.json").is_file() else "new"
+            run = RunDir(self.path)
+            if run.has_final:
+                return "done" if has_result(self.eval_path) else "evaluate"
+            return "resume" if run.has_checkpoint else "new"
+        return "done" if has_result(self.path) else "new"
 
 
 def plan(out: Path, envs: Sequence[str], agents: Sequence[str], seeds: int) -> list[Cell]:
@@ -131,7 +131,7 @@ def run_cell(
             )
         if result is not None and result.interrupted:
             return result  # interrupted: no final policy to evaluate yet
-        final = cell.path / "final"
+        final = RunDir(cell.path).final
         agent, info = runs.load_for_eval(final)
         return runs.evaluate_to_result(
             agent, cell.env, cell.eval_path, kind="eval", episodes=episodes, seed=cell.seed,

@@ -1,6 +1,7 @@
 """What the commands do, as library calls (the CLI only parses and prints).
 
-Train, resume, evaluate into a ``result.json``, and where runs go by default. Also used
+Train and resume (with the closing reports: the held-out comparison and the episode
+page), evaluate into a result file, and where runs go by default. Also used
 by `vlmagent compare`'s grid (:mod:`vlmagent.grid`), so every run of the grid is made
 the same way as a run started by hand.
 """
@@ -16,9 +17,12 @@ from typing import Any
 from vlmagent.errors import VlmAgentError
 from vlmagent.evaluate import EpisodeStats
 from vlmagent.provenance import provenance
+from vlmagent.rundir import RESULT, RunDir, fresh_run_dir
 
 #: Where runs go when no ``--out`` is given.
 RUNS_ROOT = Path("runs")
+#: Episodes of the closing held-out evaluation that ``train --html`` shows step by step.
+HTML_EPISODES = 5
 
 
 def default_run_dir(
@@ -37,15 +41,6 @@ def default_run_dir(
         return root
     stem = "-".join(parts)
     return fresh_run_dir(root, stem) if command == "train" else root / stem
-
-
-def fresh_run_dir(root: Path, stem: str) -> Path:
-    """``root/stem``, or ``root/stem-2``, ``-3``, ... : the first one that holds no run."""
-    candidate, k = root / stem, 1
-    while (candidate / "config.json").exists():
-        k += 1
-        candidate = root / f"{stem}-{k}"
-    return candidate
 
 
 def ppo_config(agent_kind: str, preset_name: str, overrides: dict[str, Any]) -> Any:
@@ -72,7 +67,7 @@ def build_agent(
 ) -> Any:
     """Seed every RNG, then build the agent (so its initial weights follow the seed)."""
     from vlmagent.agents import make_agent
-    from vlmagent.ppo.trainer import seed_everything
+    from vlmagent.seeding import seed_everything
 
     seed_everything(seed)
     return make_agent(agent_kind, env=env, env_options=env_options, **options)
@@ -107,21 +102,15 @@ def start_training(
     tensorboard: bool = False,
     html: Path | None = None,
 ) -> Any:
-    """Train a new agent into ``out_dir``; returns the trainer's TrainResult. ``html``: the
-    episode page of the closing held-out evaluation (:mod:`vlmagent.viewer`)."""
+    """Train a new agent into ``out_dir``, then write its closing reports
+    (:func:`closing_reports`); returns the trainer's TrainResult."""
     from vlmagent.ppo.trainer import train
 
+    check_closing_reports(config, html)
     agent = build_agent(agent_kind, env, env_options, agent_options, config.seed)
-    return train(
-        agent,
-        env,
-        config,
-        out_dir,
-        env_options=env_options,
-        on_update=on_update,
-        tensorboard=tensorboard,
-        html=html,
-    )
+    result = train(agent, env, config, out_dir, env_options=env_options, on_update=on_update,
+                   tensorboard=tensorboard)
+    return closing_reports(result, html)
 
 
 def continue_training(
@@ -132,14 +121,63 @@ def continue_training(
     tensorboard: bool = False,
     html: Path | None = None,
 ) -> Any:
-    """Resume ``run_dir`` exactly from its latest checkpoint (``html``: as
-    :func:`start_training`)."""
+    """Resume ``run_dir`` exactly from its latest checkpoint, then write the closing
+    reports as :func:`start_training` does."""
     from vlmagent.ppo.trainer import resume
 
     if not Path(run_dir).exists():
         raise VlmAgentError(f"nothing to resume: {run_dir} does not exist")
-    return resume(run_dir, total_steps=total_steps, on_update=on_update, tensorboard=tensorboard,
-                  html=html)
+    if html is not None:
+        check_closing_reports(None, html)
+    result = resume(run_dir, total_steps=total_steps, on_update=on_update,
+                    tensorboard=tensorboard)
+    return closing_reports(result, html)
+
+
+def check_closing_reports(config: Any, html: Path | None) -> None:
+    """Refuse, before training, an episode page that cannot be written (``config``: the
+    run's settings; None when not known yet)."""
+    if html is None:
+        return
+    from vlmagent.viewer import check_html_path
+
+    check_html_path(html)
+    if config is not None and config.final_eval_episodes < 1:
+        raise VlmAgentError("--html shows the closing held-out evaluation: it needs "
+                            "--final-eval-episodes of at least 1")
+
+
+def closing_reports(result: Any, html: Path | None = None) -> Any:
+    """After a completed run (main process): the final policy against the starting one on
+    ``final_eval_episodes`` held-out episodes, the same for both (``heldout.json``), and
+    with ``html`` the final policy's first :data:`HTML_EPISODES` of them as an episode page
+    (:mod:`vlmagent.viewer`). Returns ``result`` with both."""
+    config = result.config
+    if result.interrupted or not result.is_main or config is None:
+        return result
+    check_closing_reports(config, html)
+    if config.final_eval_episodes < 1:
+        return result
+    from vlmagent.fileio import json_safe, write_json_atomic
+    from vlmagent.heldout import final_vs_start
+
+    agent, env = result.agent, result.env_name
+    held = final_vs_start(agent, env, episodes=config.final_eval_episodes,
+                          seed=config.eval_seed, greedy=config.eval_greedy,
+                          env_options=result.env_options, record=HTML_EPISODES if html else 0)
+    agent.train()
+    if html is not None:
+        from vlmagent.viewer import write_episode_report
+
+        write_episode_report(html, held.final.records, agent,
+                             title=f"{env}: {agent.kind} after {config.total_steps} steps",
+                             meta={"run": str(result.out_dir), "env": env, "agent": agent.kind,
+                                   "eval seed": config.eval_seed, "greedy": config.eval_greedy,
+                                   "held-out result": held.line})
+    row = json_safe({"eval_seed": config.eval_seed, "greedy": config.eval_greedy,
+                     **held.to_dict()})
+    write_json_atomic(RunDir(result.out_dir).heldout, row)
+    return dataclasses.replace(result, heldout=row, html=html)
 
 
 def result_row(
@@ -196,7 +234,7 @@ def evaluate_to_result(
 ) -> Evaluation:
     """Evaluate ``agent`` on ``episodes`` fixed episodes, build the result row
     (:func:`result_row`, ``kind`` = ``zeroshot`` or ``eval``, plus ``extra``) and write it
-    to ``out_dir/result.json``.
+    to the result file of ``out_dir``.
 
     ``gif``: also an animated GIF of one episode; ``html``: also the episode viewer's page
     of every episode (:mod:`vlmagent.viewer`); both paths are recorded in the row.
@@ -222,7 +260,7 @@ def evaluate_to_result(
         size = write_episode_report(html, stats.records, agent, title=html_title,
                                     meta=result_meta(row))
         row["html"] = str(html)
-    path = Path(out_dir) / "result.json"
+    path = Path(out_dir) / RESULT
     write_json_atomic(path, row)
     return Evaluation(row, stats, path, size)
 
@@ -236,7 +274,8 @@ def agent_model(agent: Any) -> str | None:
 def load_for_eval(checkpoint: Path) -> tuple[Any, dict[str, Any]]:
     """(agent, checkpoint info) from a checkpoint dir, or a run dir (its ``final/`` or
     latest checkpoint)."""
-    from vlmagent.checkpoint import latest_checkpoint, rebuild_agent
+    from vlmagent.checkpoint import rebuild_agent
+    from vlmagent.rundir import latest_checkpoint
 
     path = Path(checkpoint)
     if not path.exists():

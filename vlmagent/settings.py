@@ -8,6 +8,10 @@ option with no second edit. Field metadata (:func:`cli`) only says how a field i
 on the command line when the default spelling (``--field-name``, ``--flag/--no-flag``)
 is not the one users know.
 
+A config may be composed of section dataclasses by inheritance (``PPOConfig``): the
+fields stay flat, each field's help is read from the class that declares it, and
+:func:`section` names the help panel of a section's options (see :class:`OptionGroup`).
+
 Every generated option defaults to None ("not given"): the command then gets only the
 settings the user gave, and the preset or the dataclass fills in the rest. Light: no
 torch, so ``vlmagent --help`` stays instant.
@@ -28,6 +32,7 @@ from dataclasses import dataclass
 from typing import Annotated, Any, TypeVar
 
 F = TypeVar("F", bound=Callable[..., Any])
+C = TypeVar("C", bound=type)
 
 
 @dataclass(frozen=True)
@@ -49,9 +54,39 @@ def cli(*names: str, invert: bool = False, flag: bool = False) -> dict[str, Any]
     return {"cli": CliSpelling(tuple(names), invert, flag)}
 
 
+def section(title: str) -> Callable[[C], C]:
+    """Class decorator: ``title`` names the section of the fields the class itself
+    declares (``"rollout"``); an :class:`OptionGroup` whose panel holds ``{section}``
+    shows each section's options in a panel of its own."""
+
+    def decorate(cls: C) -> C:
+        cls.__cli_section__ = title  # type: ignore[attr-defined]
+        return cls
+
+    return decorate
+
+
+def declaring_class(cls: type, name: str) -> type:
+    """The class in ``cls``'s MRO whose own body declares field ``name``."""
+    for klass in cls.__mro__:
+        if name in inspect.get_annotations(klass):
+            return klass
+    raise AttributeError(f"{cls.__name__} declares no field {name!r}")
+
+
 @functools.cache
 def field_docs(cls: type) -> dict[str, str]:
-    """The attribute docstrings of a dataclass (the string literal under each field)."""
+    """The attribute docstrings of a dataclass (the string literal under each field),
+    also of the fields it inherits (read from the class that declares each one)."""
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if inspect.get_annotations(klass):
+            docs.update(_own_field_docs(klass))
+    return docs
+
+
+def _own_field_docs(cls: type) -> dict[str, str]:
+    """The attribute docstrings in the body of ``cls`` itself."""
     tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
     body = tree.body[0].body  # type: ignore[attr-defined]
     docs: dict[str, str] = {}
@@ -82,7 +117,9 @@ class OptionGroup:
 
     ``name`` is the keyword under which the command receives ``{field: value}`` of the
     options the user gave; ``prefix`` goes before each option name and parameter
-    (``cnn`` -> ``--cnn-image-size``); ``exclude`` leaves fields out.
+    (``cnn`` -> ``--cnn-image-size``); ``exclude`` leaves fields out. ``panel`` is the
+    rich help panel of the options; ``{section}`` in it stands for the :func:`section` of
+    the class that declares each field (``"PPO: {section}"``: one panel per section).
     """
 
     name: str
@@ -94,6 +131,17 @@ class OptionGroup:
 
     def fields(self) -> list[dataclasses.Field]:
         return [f for f in dataclasses.fields(self.cls) if f.name not in self.exclude]
+
+    def panel_of(self, field: str) -> str | None:
+        """The help panel of ``field``'s option."""
+        if self.panel is None or "{section}" not in self.panel:
+            return self.panel
+        owner = declaring_class(self.cls, field)
+        title = owner.__dict__.get("__cli_section__")
+        if title is None:
+            raise TypeError(f"panel {self.panel!r}: {owner.__name__}, which declares "
+                            f"{self.cls.__name__}.{field}, names no section (@section)")
+        return self.panel.replace("{section}", title)
 
     def param_name(self, field: str) -> str:
         return f"{self.prefix}_{field}" if self.prefix else field
@@ -128,7 +176,8 @@ class OptionGroup:
                     names = (f"--{dash}",)
                 annotation = base | None
                 param_default = None
-            option = typer.Option(*names, help=help_, rich_help_panel=self.panel)
+            option = typer.Option(*names, help=help_,
+                                  rich_help_panel=self.panel_of(f.name))
             params.append(
                 inspect.Parameter(
                     self.param_name(f.name),

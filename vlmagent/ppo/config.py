@@ -1,9 +1,17 @@
-"""PPO hyperparameters: one frozen dataclass and named presets per agent kind.
+"""PPO hyperparameters: frozen dataclasses by concern, and named presets per agent kind.
+
+The settings are declared in one small dataclass per concern (:class:`RolloutSettings`,
+:class:`AdvantageSettings`, :class:`LossSettings`, :class:`OptimizerSettings`,
+:class:`EvalSettings`, :class:`CheckpointSettings`), each checking its own fields.
+:class:`PPOConfig` inherits them all, so every setting stays a flat attribute
+(``config.lr``), ``PPOConfig(**flat)`` / :meth:`PPOConfig.to_dict` keep the flat keys a
+run's config.json has always stored, and the CLI's option names do not change; it adds
+the checks that span concerns.
 
 Configs are never mutated at run time: derive variants with ``dataclasses.replace``
-(which re-runs the validation in ``__post_init__``). Step counts (``total_steps``,
-``eval_every``, ``checkpoint_every``) are environment steps summed over all envs and all
-processes, CleanRL's ``global_step``.
+(which re-runs every check). Step counts (``total_steps``, ``eval_every``,
+``checkpoint_every``) are environment steps summed over all envs and all processes,
+CleanRL's ``global_step``.
 """
 
 from __future__ import annotations
@@ -14,12 +22,44 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from vlmagent.errors import VlmAgentError
-from vlmagent.settings import cli
+from vlmagent.settings import cli, section
 
 
-@dataclass(frozen=True)
-class PPOConfig:
-    """Everything the PPO loop needs besides the agent and the env."""
+class _Checked:
+    """Validation of a settings dataclass: every float field finite, then the ``_check``
+    of each class in the MRO that declares one, bases first (so a composed config checks
+    each concern, then what spans them)."""
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+            value = getattr(self, f.name)
+            if isinstance(value, float) and not math.isfinite(value):
+                raise VlmAgentError(f"{f.name} must be a finite number, not {value}")
+        for klass in reversed(type(self).__mro__):
+            check = klass.__dict__.get("_check")
+            if check is not None:
+                check(self)
+
+    def _at_least_one(self, *names: str) -> None:
+        for name in names:
+            if int(getattr(self, name)) < 1:
+                raise VlmAgentError(f"{name} must be at least 1, not {getattr(self, name)}")
+
+    def _not_negative(self, *names: str) -> None:
+        for name in names:
+            if int(getattr(self, name)) < 0:
+                raise VlmAgentError(f"{name} must not be negative, not {getattr(self, name)}")
+
+    def _positive(self, *names: str) -> None:
+        for name in names:
+            if getattr(self, name) <= 0:
+                raise VlmAgentError(f"{name} must be positive, not {getattr(self, name)}")
+
+
+@section("rollout")
+@dataclass(frozen=True, kw_only=True)
+class RolloutSettings(_Checked):
+    """The run's budget and the rollouts it is collected in."""
 
     total_steps: int = 100_000
     """Environment steps to train for (all envs, all processes)."""
@@ -27,6 +67,25 @@ class PPOConfig:
     """Parallel envs per process (one SyncVectorEnv)."""
     num_steps: int = 128
     """Steps per env in one rollout; a rollout has ``num_envs * num_steps`` samples."""
+    seed: int = field(default=1, metadata=cli("--seed", "-s"))
+    """Seed of torch/numpy/random and of the env resets (``seed + i`` for env i)."""
+
+    def _check(self) -> None:
+        self._at_least_one("total_steps", "num_envs", "num_steps")
+        self._not_negative("seed")
+
+    @property
+    def batch_size(self) -> int:
+        """Samples per rollout in one process (a batch of episodes: about ``num_envs``
+        times the mean episode length)."""
+        return self.num_envs * self.num_steps
+
+
+@section("advantages")
+@dataclass(frozen=True, kw_only=True)
+class AdvantageSettings(_Checked):
+    """How returns and advantages are estimated from a rollout."""
+
     gamma: float = 0.99
     """Discount factor."""
     gae_lambda: float = 0.95
@@ -56,10 +115,74 @@ class PPOConfig:
     part of the task (a timeout fails the episode, the reward shrinks with time) and the
     observation does not show the time left, so a bootstrapped timeout looks as good as
     an average state and PPO learns to wander until the limit."""
+
+    def _check(self) -> None:
+        from vlmagent.ppo.advantages import ESTIMATORS
+
+        if not 0 <= self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
+            raise VlmAgentError("gamma and gae_lambda must be in [0, 1]")
+        if self.advantage not in ESTIMATORS:
+            raise VlmAgentError(f"unknown advantage estimator {self.advantage!r}; choose "
+                                f"{', '.join(ESTIMATORS)}")
+        if ESTIMATORS[self.advantage].episodes and self.group_size < 2:
+            raise VlmAgentError(f"--advantage {self.advantage} compares the episodes of a "
+                                f"group: --group-size must be at least 2, not "
+                                f"{self.group_size}")
+        if self.step_weight < 0:
+            raise VlmAgentError(f"step_weight must not be negative, not {self.step_weight}")
+
+    @property
+    def estimator(self) -> Any:
+        """The advantage estimator's record (:data:`vlmagent.ppo.advantages.ESTIMATORS`)."""
+        from vlmagent.ppo.advantages import ESTIMATORS
+
+        return ESTIMATORS[self.advantage]
+
+
+@section("loss")
+@dataclass(frozen=True, kw_only=True)
+class LossSettings(_Checked):
+    """The terms of the PPO loss and their weights."""
+
     clip_coef: float = 0.2
     """Surrogate clipping range (also the value clipping range)."""
     clip_vloss: bool = True
     """Clip the value loss around the rollout's values (PPO2)."""
+    ent_coef: float = 0.01
+    """Weight of the entropy bonus."""
+    vf_coef: float = 0.5
+    """Weight of the value loss."""
+    kl_coef: float = 0.0
+    """Weight of the exact KL(rollout policy || current policy) over every action in the
+    loss (a soft trust region)."""
+    max_kl: float | None = None
+    """Stop an update as soon as a minibatch's exact KL from the rollout's policy exceeds
+    this (that minibatch's step is not taken)."""
+    norm_adv: bool = True
+    """Normalize advantages (zero mean, unit std)."""
+    norm_adv_scope: str = "minibatch"
+    """Where advantages are normalized: per ``minibatch`` (CleanRL) or once over the
+    whole ``batch`` (the rollout's real transitions). With small minibatches and sparse
+    rewards, per-minibatch normalization scales a minibatch without any episode outcome
+    (pure noise) up to the same size as one that holds the outcomes."""
+
+    def _check(self) -> None:
+        self._positive("clip_coef")
+        if self.norm_adv_scope not in ("minibatch", "batch"):
+            raise VlmAgentError(
+                f"norm_adv_scope must be 'minibatch' or 'batch', not {self.norm_adv_scope!r}"
+            )
+        if self.kl_coef < 0 or (self.max_kl is not None and self.max_kl <= 0):
+            raise VlmAgentError("kl_coef must not be negative and max_kl must be positive")
+        if self.ent_coef < 0 or self.vf_coef < 0:
+            raise VlmAgentError("ent_coef and vf_coef must not be negative")
+
+
+@section("optimization")
+@dataclass(frozen=True, kw_only=True)
+class OptimizerSettings(_Checked):
+    """How each rollout is turned into optimizer steps."""
+
     update_epochs: int = 4
     """Passes over each rollout."""
     num_minibatches: int = 4
@@ -67,21 +190,11 @@ class PPOConfig:
     grad_accum: int = 1
     """Minibatches whose gradients are averaged before one optimizer step (as
     Accelerate's gradient accumulation; the paper uses 4)."""
-    ent_coef: float = 0.01
-    """Weight of the entropy bonus."""
-    vf_coef: float = 0.5
-    """Weight of the value loss."""
     max_grad_norm: float = 0.5
     """Global gradient-norm clip over all trained parameters."""
     clip_per_group: bool = False
     """Clip the gradient norm of each optimizer group ("policy", "value") separately
     instead of globally, so the value head's gradient cannot shrink the policy's step."""
-    kl_coef: float = 0.0
-    """Weight of the exact KL(rollout policy || current policy) over every action in the
-    loss (a soft trust region)."""
-    max_kl: float | None = None
-    """Stop an update as soon as a minibatch's exact KL from the rollout's policy exceeds
-    this (that minibatch's step is not taken)."""
     target_kl: float | None = None
     """Stop the epochs of an update early once the mean approx KL exceeds this."""
     lr: float = 1e-4
@@ -92,15 +205,17 @@ class PPOConfig:
     """Adam epsilon (CleanRL's 1e-5, not PyTorch's 1e-8)."""
     anneal_lr: bool = True
     """Decay both learning rates linearly to 0 over the run."""
-    norm_adv: bool = True
-    """Normalize advantages (zero mean, unit std)."""
-    norm_adv_scope: str = "minibatch"
-    """Where advantages are normalized: per ``minibatch`` (CleanRL) or once over the
-    whole ``batch`` (the rollout's real transitions). With small minibatches and sparse
-    rewards, per-minibatch normalization scales a minibatch without any episode outcome
-    (pure noise) up to the same size as one that holds the outcomes."""
-    seed: int = field(default=1, metadata=cli("--seed", "-s"))
-    """Seed of torch/numpy/random and of the env resets (``seed + i`` for env i)."""
+
+    def _check(self) -> None:
+        self._at_least_one("update_epochs", "num_minibatches", "grad_accum")
+        self._positive("lr", "value_lr", "max_grad_norm")
+
+
+@section("evaluation")
+@dataclass(frozen=True, kw_only=True)
+class EvalSettings(_Checked):
+    """Evaluations on held-out seeds during and after training."""
+
     eval_every: int = 0
     """Evaluate every this many steps on held-out seeds (0: never)."""
     eval_episodes: int = 10
@@ -114,81 +229,46 @@ class PPOConfig:
     """Held-out episodes on which the final policy is compared with the policy training
     started from (zero-shot for the VLM, random for the CNN) at the end of the run, the
     same episodes for both (0: skip). Written to ``heldout.json``."""
+
+    def _check(self) -> None:
+        self._not_negative("eval_every", "eval_episodes", "final_eval_episodes", "eval_seed")
+        if self.eval_every > 0 and self.eval_episodes < 1:
+            raise VlmAgentError("eval_episodes must be at least 1 when evaluating (eval_every > 0)")
+
+
+@section("checkpoints")
+@dataclass(frozen=True, kw_only=True)
+class CheckpointSettings(_Checked):
+    """When the run saves resumable checkpoints."""
+
     checkpoint_every: int = 0
     """Save ``checkpoints/step-N/`` every this many steps (0: only the final one)."""
 
-    def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            if isinstance(value, float) and not math.isfinite(value):
-                raise VlmAgentError(f"{f.name} must be a finite number, not {value}")
-        positive = (
-            "total_steps",
-            "num_envs",
-            "num_steps",
-            "update_epochs",
-            "num_minibatches",
-            "grad_accum",
-        )
-        for name in positive:
-            if int(getattr(self, name)) < 1:
-                raise VlmAgentError(f"{name} must be at least 1, not {getattr(self, name)}")
-        for name in ("eval_every", "checkpoint_every", "eval_episodes", "final_eval_episodes",
-                     "seed", "eval_seed"):
-            if int(getattr(self, name)) < 0:
-                raise VlmAgentError(f"{name} must not be negative, not {getattr(self, name)}")
-        if self.eval_every > 0 and self.eval_episodes < 1:
-            raise VlmAgentError("eval_episodes must be at least 1 when evaluating (eval_every > 0)")
-        from vlmagent.ppo.advantages import ESTIMATORS
+    def _check(self) -> None:
+        self._not_negative("checkpoint_every")
 
-        episodes = self.advantage in ESTIMATORS and ESTIMATORS[self.advantage].episodes
-        if not episodes and self.batch_size < 2 * self.num_minibatches:
+
+# The bases in reverse: dataclass fields (the flat dict, the CLI options) come in the order
+# rollout, advantages, loss, optimization, evaluation, checkpoints.
+@dataclass(frozen=True, kw_only=True)
+class PPOConfig(CheckpointSettings, EvalSettings, OptimizerSettings, LossSettings,
+                AdvantageSettings, RolloutSettings):
+    """Everything the PPO loop needs besides the agent and the env: the settings of every
+    concern as flat attributes, and the checks between concerns."""
+
+    def _check(self) -> None:
+        if not self.estimator.episodes and self.batch_size < 2 * self.num_minibatches:
             raise VlmAgentError(
                 f"{self.num_minibatches} minibatches of a {self.batch_size}-sample rollout "
                 "leave fewer than 2 samples each (their normalized advantages are 0); "
                 "use fewer --num-minibatches or more --num-envs / --num-steps"
             )
-        if not 0 <= self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
-            raise VlmAgentError("gamma and gae_lambda must be in [0, 1]")
-        for name in ("clip_coef", "lr", "value_lr", "max_grad_norm"):
-            if getattr(self, name) <= 0:
-                raise VlmAgentError(f"{name} must be positive, not {getattr(self, name)}")
-        if self.advantage not in ESTIMATORS:
-            raise VlmAgentError(f"unknown advantage estimator {self.advantage!r}; choose "
-                                f"{', '.join(ESTIMATORS)}")
-        if ESTIMATORS[self.advantage].episodes:
-            if self.group_size < 2:
-                raise VlmAgentError(f"--advantage {self.advantage} compares the episodes of a "
-                                    f"group: --group-size must be at least 2, not "
-                                    f"{self.group_size}")
-            if self.num_envs % self.group_size:
-                raise VlmAgentError(f"--group-size {self.group_size} must divide --num-envs "
-                                    f"{self.num_envs}")
-        if self.step_weight < 0:
-            raise VlmAgentError(f"step_weight must not be negative, not {self.step_weight}")
-        if self.norm_adv_scope not in ("minibatch", "batch"):
-            raise VlmAgentError(
-                f"norm_adv_scope must be 'minibatch' or 'batch', not {self.norm_adv_scope!r}"
-            )
-        if self.kl_coef < 0 or (self.max_kl is not None and self.max_kl <= 0):
-            raise VlmAgentError("kl_coef must not be negative and max_kl must be positive")
-        if self.ent_coef < 0 or self.vf_coef < 0:
-            raise VlmAgentError("ent_coef and vf_coef must not be negative")
-
-    @property
-    def batch_size(self) -> int:
-        """Samples per rollout in one process (a batch of episodes: about ``num_envs``
-        times the mean episode length)."""
-        return self.num_envs * self.num_steps
-
-    @property
-    def estimator(self) -> Any:
-        """The advantage estimator's record (:data:`vlmagent.ppo.advantages.ESTIMATORS`)."""
-        from vlmagent.ppo.advantages import ESTIMATORS
-
-        return ESTIMATORS[self.advantage]
+        if self.estimator.episodes and self.num_envs % self.group_size:
+            raise VlmAgentError(f"--group-size {self.group_size} must divide --num-envs "
+                                f"{self.num_envs}")
 
     def to_dict(self) -> dict[str, Any]:
+        """Every setting under its field name (a flat dict: a run's config.json "ppo")."""
         return dataclasses.asdict(self)
 
     @classmethod
@@ -281,19 +361,28 @@ AGENT_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 }
 
 
+def _presets(agent_kind: str) -> dict[str, PPOConfig]:
+    """The presets of ``agent_kind``, or a one-line error naming the kinds that have some."""
+    if agent_kind not in PRESETS:
+        raise VlmAgentError(f"no PPO presets for agent kind {agent_kind!r}; known: "
+                            f"{', '.join(PRESETS)}")
+    return PRESETS[agent_kind]
+
+
 def preset_agent_options(name: str, agent_kind: str = "vlm") -> dict[str, Any]:
     """The agent settings of preset ``name`` for ``agent_kind`` (empty when none)."""
+    preset(name, agent_kind)  # an unknown kind or name is an error, not "no settings"
     return dict(AGENT_PRESETS.get(agent_kind, {}).get(name, {}))
 
 
 def preset_names(agent_kind: str) -> list[str]:
     """Preset names available for ``agent_kind``."""
-    return list(PRESETS.get(agent_kind, PRESETS["cnn"]))
+    return list(_presets(agent_kind))
 
 
 def preset(name: str, agent_kind: str = "vlm") -> PPOConfig:
     """The named preset ("default" or "paper") for an agent kind ("vlm", "cnn", ...)."""
-    table = PRESETS.get(agent_kind, PRESETS["cnn"])
+    table = _presets(agent_kind)
     if name not in table:
         raise VlmAgentError(
             f"unknown preset {name!r} for agent {agent_kind!r}; known: {', '.join(table)}"

@@ -12,7 +12,9 @@ Departures from CleanRL's inline rollout:
   the envs' whole state, so a checkpoint can rebuild them exactly by replaying at most
   one episode (no pickled env objects). It relies on the env's randomness coming from
   ``env.unwrapped.np_random`` alone, which holds for FrozenLake and MiniGrid/BabyAI;
-  a fingerprint of the observation checks the replay.
+  a fingerprint of the observation checks the replay. The replay goes through the
+  vector env's public API (masked resets and one step, :func:`_replay_into`), so the
+  SyncVectorEnv's own autoreset state comes out right without touching its internals.
 """
 
 from __future__ import annotations
@@ -128,35 +130,9 @@ class EnvRunner:
                 f"checkpoint has {len(state['start'])} envs per process, "
                 f"this run has {self.num_envs}"
             )
-        from gymnasium.vector.utils import concatenate
-
-        venv = self.envs
-        env_obs = []
-        for i, env in enumerate(venv.envs):
-            start = state["start"][i]
-            if "seed" in start:
-                obs, _ = env.reset(seed=int(start["seed"]))
-            else:
-                bit_generator = getattr(np.random, start["rng"]["bit_generator"])()
-                bit_generator.state = start["rng"]
-                rng = np.random.Generator(bit_generator)
-                env.unwrapped.np_random = rng
-                obs, _ = env.reset()
-            for action in state["actions"][i]:
-                obs, *_ = env.step(action)
-            if _fingerprint(obs) != state["fingerprints"][i]:
-                raise VlmAgentError(
-                    f"replaying env {i} from the checkpoint did not reproduce its observation "
-                    "(is the env deterministic given its seed?)"
-                )
-            env_obs.append(obs)
         next_done = np.asarray(state["next_done"], dtype=bool)
-        # SyncVectorEnv (gymnasium 1.4, pinned) keeps the sub-env observations and the
-        # pending-autoreset flags in these attributes; set them as its own step would.
-        venv._env_obs = env_obs
-        venv._observations = concatenate(venv.single_observation_space, env_obs, venv._observations)
-        venv._autoreset_envs = next_done.copy()
-        self.next_obs = copy.deepcopy(venv._observations)
+        self.next_obs = _replay_into(self.envs, state["start"], state["actions"], next_done,
+                                     state["fingerprints"])
         self.next_done = next_done
         self.seeds = [int(s) for s in state["seeds"]]
         self._start = copy.deepcopy(state["start"])
@@ -167,6 +143,77 @@ class EnvRunner:
 
     def close(self) -> None:
         self.envs.close()
+
+
+def _replay_into(venv: gym.vector.SyncVectorEnv, starts: Sequence[dict[str, Any]],
+                 actions: Sequence[Sequence[int]], next_done: np.ndarray,
+                 fingerprints: Sequence[str]) -> Obs:
+    """Replay each env's current episode THROUGH ``venv``'s public API, so that the vector
+    env ends up holding the replayed observations and pending-autoreset flags itself (no
+    private attribute is written); returns the batched observation.
+
+    1. ``venv.reset(options={"reset_mask": m})`` (gymnasium >= 1.1) restarts just the envs
+       that took actions this episode, from their seed or saved RNG; each steps its actions
+       but the last on the sub-env itself (``venv.envs[i]``; the vector env caches nothing
+       of a sub-env but its last observation and done flag, both set again below).
+    2. One ``venv.step`` with every such env's last action: the vector env records the
+       observations and, from the step's terminated/truncated, which envs autoreset next
+       (next-step autoreset). The envs without actions take a throwaway step here ...
+    3. ... and are reset after it with another masked reset, which also clears their
+       pending autoreset (an episode without actions has no pending autoreset).
+
+    The observation fingerprints and the done flags the step returns are checked against
+    the checkpoint, so an env that does not replay deterministically, or a gymnasium whose
+    masked reset or autoreset behaves otherwise, fails loudly instead of resuming a
+    different run (tests/test_rollout_state.py holds the exact-continuation test).
+    """
+    n = venv.num_envs
+    playing = np.array([len(a) > 0 for a in actions], dtype=bool)
+    if np.any(next_done & ~playing):
+        raise VlmAgentError("the checkpoint's env state is inconsistent (an env is done "
+                            "without having taken an action)")
+
+    def masked_reset(mask: np.ndarray) -> Obs:
+        seeds: list[int | None] = [None] * n
+        for i in np.flatnonzero(mask):
+            start = starts[i]
+            if "seed" in start:
+                seeds[i] = int(start["seed"])
+            else:
+                bit_generator = getattr(np.random, start["rng"]["bit_generator"])()
+                bit_generator.state = start["rng"]
+                venv.envs[i].unwrapped.np_random = np.random.Generator(bit_generator)
+        obs, _ = venv.reset(seed=seeds, options={"reset_mask": mask.copy()})
+        return obs
+
+    obs: Obs | None = None
+    if playing.any():
+        masked_reset(playing)
+        for i in np.flatnonzero(playing):
+            for action in actions[i][:-1]:
+                _, _, terminated, truncated, _ = venv.envs[i].step(action)
+                if terminated or truncated:
+                    raise VlmAgentError(f"replaying env {i} from the checkpoint ended its "
+                                        "episode early (is the env deterministic given its seed?)")
+        filler = next(a[-1] for a in actions if a)
+        last = np.array([a[-1] if a else filler for a in actions], dtype=venv.action_space.dtype)
+        obs, _, terminated, truncated, _ = venv.step(last)
+        done = np.logical_or(terminated, truncated)
+        wrong = np.flatnonzero(playing & (done != next_done))
+        if wrong.size:
+            bad = int(wrong[0])
+            raise VlmAgentError(f"replaying env {bad} from the checkpoint did not reproduce "
+                                "its done flag (is the env deterministic given its seed?)")
+    if not playing.all():
+        obs = masked_reset(~playing)
+    assert obs is not None
+    for i in range(n):
+        if _fingerprint(_single(obs, i)) != fingerprints[i]:
+            raise VlmAgentError(
+                f"replaying env {i} from the checkpoint did not reproduce its observation "
+                "(is the env deterministic given its seed?)"
+            )
+    return obs
 
 
 @dataclass

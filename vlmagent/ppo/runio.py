@@ -1,11 +1,11 @@
 """What a training run writes and how it stops: the run folder's lock, its files, its
-checkpoints, and the stop signals.
+checkpoints, and the stop signals. Where each file goes is :class:`~vlmagent.rundir.RunDir`'s.
 
-- :class:`RunLock`: one writer per run folder (an OS lock on ``.lock``, released when the
-  process ends however it ends, so a dead process never leaves a stale lock).
-- :class:`RunWriter`: ``config.json``, ``metrics.jsonl``, ``eval.jsonl`` and TensorBoard.
-- :class:`Checkpoints`: ``checkpoints/step-N/`` and ``final/`` with the trainer state that
-  makes a resume exact.
+- :class:`RunLock`: one writer per run folder (an OS lock on its lock file, released when
+  the process ends however it ends, so a dead process never leaves a stale lock).
+- :class:`RunWriter`: the run's config, metrics and evaluation lines, and TensorBoard.
+- :class:`Checkpoints`: the agent's checkpoints with the trainer state that makes a resume
+  exact.
 - :class:`StopSignals`: SIGINT / SIGTERM set a flag that the loop reads between updates;
   the run then saves its last finished update. A second signal stops at once.
 """
@@ -27,10 +27,11 @@ from safetensors import SafetensorError
 from vlmagent.checkpoint import save_checkpoint
 from vlmagent.errors import VlmAgentError
 from vlmagent.fileio import json_safe, write_error, write_text_atomic
+from vlmagent.ppo.distributed import any_process
 from vlmagent.provenance import provenance
+from vlmagent.rundir import RunDir
 
 STATE_VERSION = 1
-LOCK_FILE = ".lock"
 
 
 class RunLock:
@@ -41,8 +42,8 @@ class RunLock:
     written into the file for the message the next writer gets.
     """
 
-    def __init__(self, run_dir: Path) -> None:
-        self.path = Path(run_dir) / LOCK_FILE
+    def __init__(self, run_dir: RunDir | Path) -> None:
+        self.path = (run_dir if isinstance(run_dir, RunDir) else RunDir(run_dir)).lock
         self._fh: Any = None
 
     def acquire(self) -> RunLock:
@@ -88,23 +89,6 @@ class RunLock:
         self.release()
 
 
-def clean_stale_temporaries(run_dir: Path) -> list[Path]:
-    """Remove the half-written checkpoint folders a killed process left behind
-    (``.step-N.tmp-PID-*``, ``.final.tmp-*``, ``.*.old-*``). Call it holding the run
-    folder's lock: then no live writer owns them. Returns what was removed."""
-    import shutil
-
-    removed = []
-    for parent in (Path(run_dir), Path(run_dir) / "checkpoints"):
-        if not parent.is_dir():
-            continue
-        for p in parent.iterdir():
-            if p.is_dir() and p.name.startswith(".") and (".tmp-" in p.name or ".old-" in p.name):
-                shutil.rmtree(p, ignore_errors=True)
-                removed.append(p)
-    return removed
-
-
 def truncate_jsonl(path: Path, max_step: int) -> None:
     """Drop the lines written after ``max_step`` (a resumed run rewrites them), and a torn
     last line (a crash or a full disk in the middle of a write)."""
@@ -131,23 +115,23 @@ def truncate_jsonl(path: Path, max_step: int) -> None:
 class RunWriter:
     """The run folder's log files, written by the main process only.
 
-    ``config.json`` once, then one ``metrics.jsonl`` line per update and one
-    ``eval.jsonl`` line per periodic evaluation (lines past ``start_step`` from an
+    The run's config once, then one metrics line per update and one evaluation line per
+    periodic evaluation (lines past ``start_step`` from an
     earlier attempt are dropped first), mirrored to TensorBoard when asked.
     """
 
-    def __init__(self, out_dir: Path, run_config: dict[str, Any], *, start_step: int,
+    def __init__(self, run_dir: RunDir, run_config: dict[str, Any], *, start_step: int,
                  tensorboard: bool, tb_tags: dict[str, str], enabled: bool = True) -> None:
-        self.out_dir = Path(out_dir)
-        self.metrics_path = self.out_dir / "metrics.jsonl"
-        self.eval_path = self.out_dir / "eval.jsonl"
+        self.run_dir = run_dir
+        self.metrics_path = run_dir.metrics
+        self.eval_path = run_dir.evals
         self.enabled = enabled
         self.tb_tags = tb_tags
         self._tb = None
         if not enabled:
             return
-        self.out_dir.mkdir(parents=True, exist_ok=True)
-        config_path = self.out_dir / "config.json"
+        run_dir.root.mkdir(parents=True, exist_ok=True)
+        config_path = run_dir.config
         run_config = {**run_config, "provenance": provenance()}
         if start_step > 0 and config_path.is_file():
             # A resume: the run's origin stays; each resume is added to it.
@@ -167,7 +151,7 @@ class RunWriter:
                 raise VlmAgentError(
                     "--tensorboard needs the tensorboard package (pip install tensorboard)"
                 ) from None
-            self._tb = SummaryWriter(str(self.out_dir / "tensorboard"),
+            self._tb = SummaryWriter(str(run_dir.tensorboard),
                                      purge_step=start_step or None)
 
     def metrics(self, row: dict[str, Any]) -> None:
@@ -208,18 +192,10 @@ class Checkpoints:
     """Writes the run's checkpoints (main process): agent weights plus the trainer state
     (optimizer, scheduler, counters, every process's RNGs and envs) for an exact resume."""
 
-    def __init__(self, out_dir: Path, agent: Any, meta: dict[str, Any], world: int) -> None:
-        self.out_dir = Path(out_dir)
+    def __init__(self, agent: Any, meta: dict[str, Any], world: int) -> None:
         self.agent = agent
         self.meta = meta
         self.world = world
-
-    def step_path(self, global_step: int) -> Path:
-        return self.out_dir / "checkpoints" / f"step-{global_step}"
-
-    @property
-    def final_path(self) -> Path:
-        return self.out_dir / "final"
 
     def save(self, path: Path, counters: dict[str, int], optimizer: Any, scheduler: Any,
              rank_states: list[dict[str, Any]]) -> Path:
@@ -227,7 +203,7 @@ class Checkpoints:
             "version": STATE_VERSION,
             **counters,
             "world_size": self.world,
-            # Bit-exact resume holds at the same thread count and device (see _start_state).
+            # Bit-exact resume holds at the same thread count and device (ppo.run).
             "torch_threads": torch.get_num_threads(),
             "device": str(self.agent.device),
             "optimizer": optimizer.state_dict() if optimizer is not None else None,
@@ -289,11 +265,7 @@ class StopSignals:
 
     def agreed(self, world: int) -> bool:
         """Whether any process was asked to stop (every process calls this together)."""
-        if world == 1:
-            return self.requested
-        from vlmagent.ppo.trainer import _all_reduce_sum
-
-        return bool(_all_reduce_sum(torch.tensor([float(self.requested)]), world).item() > 0)
+        return any_process(self.requested, world)
 
     def __enter__(self) -> StopSignals:
         if threading.current_thread() is threading.main_thread():

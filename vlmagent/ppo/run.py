@@ -1,0 +1,272 @@
+"""One process's training run, built in one place (:func:`open_run`): the accelerator
+(rank, world), the agent and its optimizer, the envs, the counters, the run folder's
+writer and checkpoints. The loop (:func:`vlmagent.ppo.trainer.train_loop`) reads it."""
+
+from __future__ import annotations
+
+import copy
+import sys
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from vlmagent import __version__
+from vlmagent.agents.base import Agent
+from vlmagent.errors import VlmAgentError
+from vlmagent.ppo.config import PPOConfig
+from vlmagent.ppo.distributed import broadcast_parameters, gather, sum_over_processes
+from vlmagent.ppo.rollout import EnvRunner, EpisodeRunner
+from vlmagent.ppo.runio import STATE_VERSION, Checkpoints, RunWriter
+from vlmagent.rundir import RunDir
+from vlmagent.seeding import global_rng_state, seed_everything, set_global_rng_state
+
+#: TensorBoard tags, CleanRL's names.
+TB_TAGS = {
+    "mean_return": "charts/episodic_return",
+    "mean_length": "charts/episodic_length",
+    "success_rate": "charts/success_rate",
+    "lr": "charts/learning_rate",
+    "value_lr": "charts/value_learning_rate",
+    "sps": "charts/SPS",
+    "policy_loss": "losses/policy_loss",
+    "value_loss": "losses/value_loss",
+    "entropy": "losses/entropy",
+    "approx_kl": "losses/approx_kl",
+    "old_approx_kl": "losses/old_approx_kl",
+    "clipfrac": "losses/clipfrac",
+    "explained_variance": "losses/explained_variance",
+    "kl": "losses/kl",
+    "grad_norm": "losses/grad_norm",
+}
+
+
+@dataclass
+class Run:
+    """Everything one process of a training run holds while the loop runs."""
+
+    agent: Agent
+    env_name: str
+    env_options: dict[str, Any]
+    config: PPOConfig
+    dir: RunDir
+    acc: Any
+    optimizer: torch.optim.Optimizer | None
+    scheduler: Any
+    params: list[torch.nn.Parameter]
+    runner: EnvRunner | EpisodeRunner
+    perm_rng: np.random.Generator
+    counters: dict[str, int]
+    """``update``, ``global_step``, ``episodes``: what the metrics lines and the LR
+    schedule (batches of episodes) count by."""
+    num_updates: int | None
+    """Updates to run (rollouts); None for batches of episodes, which run by steps."""
+    writer: RunWriter
+    checkpoints: Checkpoints
+    saved_step: int | None
+    """The global step of the newest checkpoint this run can go back to."""
+
+    @property
+    def rank(self) -> int:
+        return int(self.acc.process_index)
+
+    @property
+    def world(self) -> int:
+        return int(self.acc.num_processes)
+
+    @property
+    def is_main(self) -> bool:
+        return bool(self.acc.is_main_process)
+
+    @property
+    def planned_steps(self) -> int:
+        if self.num_updates is None:
+            return self.config.total_steps
+        return self.num_updates * self.config.batch_size * self.world
+
+    def finished(self) -> bool:
+        if self.num_updates is None:
+            return self.counters["global_step"] >= self.config.total_steps
+        return self.counters["update"] >= self.num_updates
+
+    def learning_rates(self) -> tuple[float, float]:
+        """The current (policy, value) learning rates (the configured ones without a group)."""
+        return (_group_lr(self.optimizer, "policy", self.config.lr),
+                _group_lr(self.optimizer, "value", self.config.value_lr))
+
+    def advance(self, steps_taken: int, episodes: list[Any]) -> list[Any]:
+        """Count one update (``steps_taken`` env steps by this process), step the LR
+        schedule; returns every process's finished ``episodes``."""
+        c = self.counters
+        c["global_step"] += (int(sum_over_processes(steps_taken, self.world))
+                             if self.config.estimator.episodes
+                             else self.config.batch_size * self.world)
+        c["update"] += 1
+        if self.scheduler is not None:
+            with warnings.catch_warnings():
+                # An update without signal takes no optimizer step; the schedule still
+                # follows the steps taken.
+                warnings.filterwarnings("ignore", "Detected call of `lr_scheduler")
+                self.scheduler.step()
+        episodes = gather(episodes, self.world)
+        c["episodes"] += len(episodes)
+        return episodes
+
+    def save(self, path: Path, gather_ranks: bool = True) -> Path:
+        """Checkpoint the run at ``path`` (every process calls this: the processes'
+        states are gathered; the main one writes)."""
+        mine = [self._rank_state()]
+        ranks = gather(mine, self.world) if gather_ranks else mine
+        if self.is_main:
+            self.checkpoints.save(path, dict(self.counters), self.optimizer, self.scheduler,
+                                  ranks)
+        if gather_ranks:
+            self.acc.wait_for_everyone()
+        self.saved_step = self.counters["global_step"]
+        return path
+
+    def _rank_state(self) -> dict[str, Any]:
+        """Everything one process owns: RNGs and its envs."""
+        return {**global_rng_state(),
+                "perm_rng": copy.deepcopy(self.perm_rng.bit_generator.state),
+                "envs": self.runner.state_dict()}
+
+    def close(self) -> None:
+        self.writer.close()
+        self.runner.close()
+
+
+def _group_lr(optimizer: torch.optim.Optimizer | None, name: str, default: float) -> float:
+    if optimizer is None:
+        return default
+    return next((g["lr"] for g in optimizer.param_groups if g["name"] == name), default)
+
+
+def open_run(agent: Agent, env_name: str, config: PPOConfig, run_dir: RunDir, *,
+             env_options: dict[str, Any], accelerator: Any,
+             resume_state: dict[str, Any] | None, tensorboard: bool) -> Run:
+    """This process's run: fresh (seeded) or from a checkpoint's trainer state."""
+    acc = accelerator
+    rank, world = acc.process_index, acc.num_processes
+    num_updates = None  # a batch of episodes has as many steps as they take: run by steps
+    if not config.estimator.episodes:
+        num_updates = config.total_steps // (config.batch_size * world)
+        if num_updates < 1:
+            raise VlmAgentError(
+                f"total steps {config.total_steps} is less than one update "
+                f"({config.num_envs} envs x {config.num_steps} steps x {world} processes)")
+    counters = {"update": 0, "global_step": 0, "episodes": 0}
+    optimizer, scheduler, params = _optimizer(agent, config, num_updates, acc.device, world,
+                                              counters)
+    runner, perm_rng, start = _start_state(env_name, env_options, config, rank, world,
+                                           optimizer, scheduler, resume_state, agent.device)
+    counters.update(start)  # the same dict: the schedule reads it
+    if num_updates is not None:
+        counters["update"] = min(counters["update"], num_updates)
+    run_config = {"env": env_name, "env_options": env_options, "agent": agent.describe(),
+                  "ppo": config.to_dict(), "seed": config.seed, "world_size": world,
+                  "package_version": __version__}
+    writer = RunWriter(run_dir, run_config, start_step=counters["global_step"],
+                       tensorboard=tensorboard, tb_tags=TB_TAGS, enabled=acc.is_main_process)
+    checkpoints = Checkpoints(agent, {"env": env_name, "env_options": env_options,
+                                      "world_size": world}, world)
+    return Run(agent, env_name, env_options, config, run_dir, acc, optimizer, scheduler, params,
+               runner, perm_rng, counters, num_updates, writer, checkpoints,
+               counters["global_step"] if resume_state is not None else None)
+
+
+def _optimizer(agent: Agent, config: PPOConfig, num_updates: int | None, device: Any,
+               world: int, counters: dict[str, int]
+               ) -> tuple[torch.optim.Optimizer | None, Any, list[torch.nn.Parameter]]:
+    """Adam over the agent's parameter groups (two learning rates; no "value" group when
+    the estimator uses no critic), the linear schedule (by updates, or, for batches of
+    episodes, by ``counters["global_step"]`` of ``total_steps``), and the flat parameter
+    list; parameters broadcast from rank 0."""
+    if agent.device != device:
+        agent.to(device)
+    agent.train()
+    lrs = {"policy": config.lr, "value": config.value_lr}
+    groups = agent.trainable_groups()
+    if not config.estimator.needs_critic:
+        groups = {k: v for k, v in groups.items() if k != "value"}
+    param_groups = [{"params": list(ps), "lr": lrs[name], "name": name}
+                    for name, ps in groups.items() if ps]
+    params = [p for g in param_groups for p in g["params"]]
+    if not params:
+        return None, None, params
+    optimizer = torch.optim.Adam(param_groups, eps=config.adam_eps)
+
+    def lr_lambda(k: int) -> float:  # CleanRL's frac = 1 - (update - 1) / num_updates
+        if not config.anneal_lr:
+            return 1.0
+        if num_updates is None:
+            return max(0.0, 1.0 - counters["global_step"] / config.total_steps)
+        return max(0.0, 1.0 - k / num_updates)
+
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda)
+    # Every trainable group, also one the estimator leaves out of the optimizer (the value
+    # head without a critic): every process holds the same agent.
+    broadcast_parameters([p for ps in agent.trainable_groups().values() for p in ps], world)
+    return optimizer, scheduler, params
+
+
+def _start_state(env_name: str, env_options: dict[str, Any], config: PPOConfig, rank: int,
+                 world: int, optimizer: Any, scheduler: Any,
+                 resume_state: dict[str, Any] | None, acc_device: Any = "cpu"
+                 ) -> tuple[EnvRunner | EpisodeRunner, np.random.Generator, dict[str, int]]:
+    """This process's envs, RNGs and counters: fresh (seeded) or from a checkpoint."""
+    seeds = [config.seed + rank * config.num_envs + i for i in range(config.num_envs)]
+    perm_rng = np.random.default_rng(config.seed + rank)
+    counters = {"update": 0, "global_step": 0, "episodes": 0}
+    if resume_state is None:
+        seed_everything(config.seed + rank)
+        return _new_runner(env_name, env_options, config, rank, seeds), perm_rng, counters
+    if resume_state.get("version") != STATE_VERSION:
+        raise VlmAgentError(
+            f"trainer state version {resume_state.get('version')!r} is not {STATE_VERSION}")
+    counters = {k: int(resume_state[k]) for k in counters}
+    if optimizer is not None and resume_state.get("optimizer") is not None:
+        optimizer.load_state_dict(resume_state["optimizer"])
+        scheduler.load_state_dict(resume_state["scheduler"])
+    rank_states = resume_state["ranks"]
+    if rank < len(rank_states):
+        runner = _new_runner(env_name, env_options, config, rank, seeds)
+        runner.load_state_dict(rank_states[rank]["envs"])
+        set_global_rng_state(rank_states[rank])
+        perm_rng.bit_generator.state = rank_states[rank]["perm_rng"]
+    else:
+        # This rank was not in the checkpoint (more processes now): fresh envs.
+        seed_everything(config.seed + rank + counters["global_step"])
+        runner = _new_runner(env_name, env_options, config, rank,
+                             [s + counters["global_step"] for s in seeds])
+    _note_inexact_resume(resume_state, rank, acc_device)
+    if int(resume_state.get("world_size", world)) != world and not config.estimator.episodes:
+        # Another number of processes: count updates by steps (not exact any more).
+        counters["update"] = counters["global_step"] // (config.batch_size * world)
+    return runner, perm_rng, counters
+
+
+def _new_runner(env_name: str, env_options: dict[str, Any], config: PPOConfig, rank: int,
+                start_seeds: list[int]) -> EnvRunner | EpisodeRunner:
+    from vlmagent.envs import make_env, make_vec_env
+
+    if config.estimator.episodes:
+        envs = [make_env(env_name, **env_options) for _ in range(config.num_envs)]
+        return EpisodeRunner(envs, config.group_size, config.seed, rank)
+    return EnvRunner(make_vec_env(env_name, config.num_envs, seed=start_seeds[0], **env_options),
+                     start_seeds)
+
+
+def _note_inexact_resume(resume_state: dict[str, Any], rank: int, acc_device: Any) -> None:
+    """Say so when the run goes on with another thread count or device: bit-exact resume
+    holds at the same ones only."""
+    saved_threads, threads = resume_state.get("torch_threads"), torch.get_num_threads()
+    saved_device = resume_state.get("device")
+    if rank == 0 and ((saved_threads not in (None, threads))
+                      or (saved_device not in (None, str(acc_device)))):
+        print(f"note: checkpointed with {saved_threads} torch threads on {saved_device}, "
+              f"resuming with {threads} on {acc_device}: the run continues to numerical "
+              "precision (about 1e-8 in the losses), not bit for bit", file=sys.stderr)
