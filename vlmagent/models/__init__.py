@@ -2,7 +2,10 @@
 
 (The tiny random models of tests and benchmarks are in :mod:`vlmagent.testing.tiny`.)
 
-Kept import-light (the CLI imports it): everything is re-exported lazily.
+Kept import-light (the CLI imports it): everything is re-exported lazily. (The VLM
+agent's ``--dry-run`` report, which builds on these, is
+:func:`vlmagent.agents.vlm.dry_run_report`: the agent imports the models, not the other
+way round.)
 """
 
 from __future__ import annotations
@@ -19,14 +22,7 @@ _EXPORTS = {
     "family_for_model_type": "vlmagent.models.families",
 }
 
-__all__ = [*_EXPORTS, "dry_run_report"]
-
-
-def dry_run_report(cfg: Any, num_actions: int, **options: Any) -> dict[str, Any]:
-    """See :func:`vlmagent.agents.vlm.dry_run_report`."""
-    from vlmagent.agents.vlm import dry_run_report as report
-
-    return report(cfg, num_actions, **options)
+__all__ = [*_EXPORTS]
 
 
 def __getattr__(name: str) -> Any:
