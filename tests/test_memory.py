@@ -141,3 +141,20 @@ def test_idefics_9b_in_4bit_with_the_papers_minibatch(tmp_path):
                                     lora_targets="language"), 5, env=ENV, minibatch_size=4)
     assert lang["activation_vision_bytes"] == 0
     assert lang["activation_bytes"] < small["activation_bytes"]
+
+
+def test_the_additional_vocabulary_is_in_the_logits(tmp_path):
+    """Idefics v1's decoupled head (``Family.additional_vocab``) scores ``vocab_size +
+    additional_vocab_size`` logits per action token."""
+    from test_models import IDEFICS_9B  # tests/ is on sys.path under pytest
+    from transformers import AutoConfig
+
+    from vlmagent.models.memory import RowTokens, activation_estimate
+
+    (tmp_path / "config.json").write_text(json.dumps(IDEFICS_9B))
+    config = AutoConfig.from_pretrained(tmp_path)
+    rows = RowTokens(100, [3, 4], [2, 3], 257, 64)
+    terms = activation_estimate("idefics", config, rows, [], minibatch=2, dtype_bytes=2)
+    vocab, hidden = 32000 + 2, 4096
+    assert terms["logit_bytes"] == 2 * 5 * (vocab * 8 + hidden * 2)
+    assert terms["logit_transient_bytes"] == 2 * 5 * vocab * 16

@@ -55,8 +55,10 @@ leaves it to the model's own forward, given the per-token modality types):
 Prompts are tokenized by us (for offsets). Families whose processor expands an image
 placeholder into many tokens (Idefics2/3, SmolVLM, LLaVA) are run through the
 processor once per state, and our tokenization of the text after the image is
-spliced onto the processor's ids (checked to agree); Idefics v1's one ``<image>``
-token needs no expansion, so its inputs are built here entirely.
+spliced onto the processor's ids (checked to agree). A family that cross-attends to
+the image (Idefics v1) keeps one ``<image>`` token, which needs no expansion; its image
+inputs (pixels, features, per-token image mask) come from
+:class:`~vlmagent.models.cross_attention.CrossAttentionImage`.
 """
 
 from __future__ import annotations
@@ -70,6 +72,7 @@ import numpy as np
 import torch
 
 from vlmagent.errors import VlmAgentError
+from vlmagent.models.cross_attention import CrossAttentionImage
 from vlmagent.models.families import Family
 from vlmagent.prompts import Prompt, PromptBuilder
 
@@ -90,8 +93,8 @@ class LowerState:
 
     #: (L, H) the hidden state entering the first adapted layer, one row per token.
     hidden: torch.Tensor
-    #: (S, D) Idefics v1: the image features its cross-attention reads (the vision tower
-    #: and resampler are frozen too); None for the other families.
+    #: (S, D) the image features a cross-attending family's cross-attention reads (the
+    #: vision tower and resampler are frozen too); None for the other families.
     image_features: torch.Tensor | None = None
 
 
@@ -110,7 +113,8 @@ class EncodedStates:
     n_words: list[list[int]]
     #: Batched image inputs (dim 0 = state), or None without images.
     image_inputs: dict[str, torch.Tensor] | None
-    #: (B, A) Idefics v1 only: 1 where a token may attend to the image.
+    #: (B, A) families that cross-attend to the image only: 1 where a token may attend to
+    #: the image (:meth:`CrossAttentionImage.token_mask`).
     image_masks: list[list[list[int]]] | None = None
     #: (B,) per state, what the frozen lower layers gave its packed row
     #: (:class:`LowerState`), kept from an earlier forward; None where not computed yet.
@@ -324,6 +328,68 @@ def shared_prefix_length(enc: EncodedStates, b: int) -> int:
     return lcp
 
 
+def _check_prefix_attention(text_cfg: Any) -> None:
+    """Refuse the packed prefix path on an attention kernel that cannot take its 4D
+    tree mask: FlashAttention (``attn_implementation="flash_attention_2"``, or 3)
+    takes only a 2D padding mask, so the actions' continuations would see each other
+    and the scores would be silently wrong. The text model's setting is what counts
+    (the vision tower gets no mask from us); transformers copies a top-level
+    ``attn_implementation`` onto the sub-configs."""
+    impl = getattr(text_cfg, "_attn_implementation", None)
+    if isinstance(impl, str) and "flash" in impl:
+        raise VlmAgentError(
+            f"prefix scoring needs a 4D attention mask, which attn_implementation="
+            f"{impl!r} cannot take; use --scoring full, or load the model with "
+            "attn_implementation='sdpa'"
+        )
+
+
+def _value_features(hidden: torch.Tensor, value_pos: Sequence[int], value_input: str
+                    ) -> torch.Tensor:
+    """The value head's input from the hidden states (B, L, H) of rows whose state
+    prompt spans positions 0..value_pos[b] (every row starts with it)."""
+    dev = hidden.device
+    vpos = torch.tensor(list(value_pos), device=dev)
+    last = hidden[torch.arange(hidden.shape[0], device=dev), vpos]  # (B, H)
+    if value_input == "last":
+        return last
+    upto = torch.arange(hidden.shape[1], device=dev)[None, :] <= vpos[:, None]  # (B, L)
+    w = upto.to(hidden.dtype)
+    mean = (hidden * w[:, :, None]).sum(1) / w.sum(1, keepdim=True)  # (B, H)
+    return mean if value_input == "mean" else torch.cat([last, mean], -1)
+
+
+def _same_image(ids: torch.Tensor, image_token_id: int) -> torch.Tensor:
+    """(B, L, L) True where query and key are tokens of the same image: each run of
+    image tokens is one image (as Gemma 3's ``get_block_sequence_ids_for_mask``)."""
+    img = ids == image_token_id  # (B, L)
+    starts = img & ~torch.nn.functional.pad(img, (1, 0))[:, :-1]
+    block = torch.where(img, starts.long().cumsum(1), 0)  # 1, 2, ... on images, 0 else
+    return (block[:, :, None] == block[:, None, :]) & (block[:, :, None] > 0)
+
+
+def _layer_masks(allowed: torch.Tensor, pos: torch.Tensor, text_cfg: Any, dtype: torch.dtype,
+                 dev: torch.device) -> Any:
+    """The additive 4D mask (B, 1, L, L), or one per layer type when the text model
+    has sliding-window layers: a prepared 4D mask is used as-is for every layer, so
+    the window (``key > query - window`` in the model's masks) is applied here, on
+    the unpacked positions ``pos`` (B, L)."""
+    def additive(ok: torch.Tensor) -> torch.Tensor:
+        return torch.zeros(ok.shape, dtype=dtype, device=dev).masked_fill(
+            ~ok.to(dev), torch.finfo(dtype).min)[:, None]  # (B, 1, L, L)
+
+    types = set(getattr(text_cfg, "layer_types", None) or ())
+    window = getattr(text_cfg, "sliding_window", None)
+    if "sliding_attention" not in types or not window:
+        return additive(allowed)
+    if types - {"full_attention", "sliding_attention"}:
+        raise VlmAgentError(f"prefix scoring cannot build masks for layer types "
+                            f"{sorted(types)}; use --scoring full")
+    near = (pos[:, :, None] - pos[:, None, :]) < window  # (B, L, L)
+    return {"full_attention": additive(allowed),
+            "sliding_attention": additive(allowed & near)}
+
+
 class ActionScorer:
     """Scores action prompts with a (possibly LoRA-wrapped) Hugging Face model."""
 
@@ -357,8 +423,11 @@ class ActionScorer:
         self.mode = mode
         self.action_norm = action_norm
         self.value_input = value_input
+        #: The image inputs of a family that cross-attends to the image, else None.
+        self.cross_attention = (CrossAttentionImage(self.hf_model, processor)
+                                if family.cross_attends_image else None)
         if mode == "prefix":
-            self._check_prefix_attention()
+            _check_prefix_attention(self._text_config())
         #: Set when the layers below the adapters are frozen and ``keep_lower`` asks to
         #: keep their output per state (prefix scoring only; see :meth:`_score_prefix`).
         self.frozen_lower: Any = None
@@ -369,21 +438,6 @@ class ActionScorer:
             start = adapter_start(self.hf_model, layers)
             if start > 0:
                 self.frozen_lower = FrozenLowerLayers(self.hf_model, layers, start)
-
-    def _check_prefix_attention(self) -> None:
-        """Refuse the packed prefix path on an attention kernel that cannot take its 4D
-        tree mask: FlashAttention (``attn_implementation="flash_attention_2"``, or 3)
-        takes only a 2D padding mask, so the actions' continuations would see each other
-        and the scores would be silently wrong. The text model's setting is what counts
-        (the vision tower gets no mask from us); transformers copies a top-level
-        ``attn_implementation`` onto the sub-configs."""
-        impl = getattr(self._text_config(), "_attn_implementation", None)
-        if isinstance(impl, str) and "flash" in impl:
-            raise VlmAgentError(
-                f"prefix scoring needs a 4D attention mask, which attn_implementation="
-                f"{impl!r} cannot take; use --scoring full, or load the model with "
-                "attn_implementation='sdpa'"
-            )
 
     # ----------------------------------------------------------------- model parts
     @property
@@ -444,7 +498,7 @@ class ActionScorer:
         if use_image and self.family.processor_expands_image:
             image_inputs, heads, cut = self._expand_images(prompts, ids, offs, pil, add_special)
         elif use_image:
-            image_inputs = self._idefics_pixels(pil)
+            image_inputs = self.cross_attention.pixel_inputs(pil)
 
         seqs, starts, ends, values, words = [], [], [], [], []
         for b in range(b_count):
@@ -472,9 +526,8 @@ class ActionScorer:
             words.append(row_w)
 
         image_masks = None
-        if self.family.cross_attends_image:
-            image_masks = [[self._idefics_image_mask(s) if use_image else [0] * len(s)
-                            for s in row] for row in seqs]
+        if self.cross_attention is not None:
+            image_masks = self.cross_attention.token_masks(seqs, use_image)
         return EncodedStates(seqs, starts, ends, values, words, image_inputs, image_masks)
 
     def _expand_images(self, prompts, ids, offs, pil, add_special):
@@ -513,49 +566,7 @@ class ActionScorer:
             inputs["pixel_values"] = inputs["pixel_values"].view(b_count, int(patches[0]), -1)
         return inputs, heads, cut
 
-    def _idefics_pixels(self, pil) -> dict[str, torch.Tensor]:
-        pv = self.processor.image_processor(pil, return_tensors="pt")
-        pv = pv["pixel_values"] if not isinstance(pv, torch.Tensor) else pv
-        if pv.ndim == 4:  # (B, 3, H, W) -> (B, images=1, 3, H, W)
-            pv = pv[:, None]
-        return {"pixel_values": pv}
-
-    def _idefics_image_mask(self, seq: list[int]) -> list[int]:
-        # As IdeficsProcessor: a token attends to the image once the <image> token has
-        # been seen, until an end-of-document token.
-        image_id = self.tokenizer.convert_tokens_to_ids("<image>")
-        eos = self.tokenizer.eos_token_id
-        seen, eod, out = False, False, []
-        for t in seq:
-            if t == image_id:
-                seen, eod = True, False
-            out.append(1 if seen and not eod else 0)
-            if t == eos:
-                eod = True
-        return out
-
     # ----------------------------------------------------------------- forward parts
-    def _idefics_features(self, pixel_values: torch.Tensor | None, batch: int
-                          ) -> tuple[str, torch.Tensor]:
-        """Idefics v1 image features once per state: (kwarg name, (B, S, D))."""
-        dec = self._decoder()
-        cfg = self.hf_model.config
-        key = self._idefics_feature_key()
-        if pixel_values is None:
-            # No image: one zero feature that no token may attend to (gate = 0).
-            return key, torch.zeros(batch, 1, cfg.vision_config.embed_dim,
-                                    dtype=self._dtype, device=self._device)
-        pv = pixel_values.flatten(0, 1).to(self._device, self._dtype)
-        feats = dec.vision_model(pixel_values=pv).last_hidden_state
-        if cfg.use_resampler:
-            feats = dec.perceiver_resampler(feats)
-        return key, feats  # (B, S, D): one image per state
-
-    def _idefics_feature_key(self) -> str:
-        """The forward keyword of Idefics v1's precomputed image features."""
-        return ("perceiver_embeddings" if self.hf_model.config.use_resampler
-                else "image_encoder_embeddings")
-
     def _model_images(self, images: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Image inputs as the model's forward takes them, on its device."""
         out = {k: v.to(self._device) for k, v in images.items()}
@@ -583,19 +594,6 @@ class ActionScorer:
         elif self.action_norm == "word":
             lp_sum = lp_sum / torch.tensor(enc.n_words, device=lp_sum.device)
         return ScoreOutput(lp_sum, value_h.float(), n_tok)
-
-    def _value_features(self, hidden: torch.Tensor, value_pos: Sequence[int]) -> torch.Tensor:
-        """The value head's input from the hidden states (B, L, H) of rows whose state
-        prompt spans positions 0..value_pos[b] (every row starts with it)."""
-        dev = hidden.device
-        vpos = torch.tensor(list(value_pos), device=dev)
-        last = hidden[torch.arange(hidden.shape[0], device=dev), vpos]  # (B, H)
-        if self.value_input == "last":
-            return last
-        upto = torch.arange(hidden.shape[1], device=dev)[None, :] <= vpos[:, None]  # (B, L)
-        w = upto.to(hidden.dtype)
-        mean = (hidden * w[:, :, None]).sum(1) / w.sum(1, keepdim=True)  # (B, H)
-        return mean if self.value_input == "mean" else torch.cat([last, mean], -1)
 
     def _token_logprobs(self, hidden: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
         """log P(target | hidden) for N rows: lm_head on only these rows. (N,)
@@ -641,23 +639,21 @@ class ActionScorer:
                 s, e = enc.act_start[b][a], enc.act_end[b][a]
                 row.append(self._token_logprobs(hidden[s - 1:e - 1], ids[0, s:e]).sum())
                 if a == 0:
-                    values.append(self._value_features(hidden[None], [enc.value_pos[b]])[0])
+                    values.append(_value_features(hidden[None], [enc.value_pos[b]],
+                                                  self.value_input)[0])
             rows.append(torch.stack(row))
         return self._finish(torch.stack(rows), enc, torch.stack(values))
 
     def _extra_single(self, enc: EncodedStates, b: int, a: int) -> dict[str, Any]:
-        dev = self._device
-        if self.family.cross_attends_image:
-            pv = None if enc.image_inputs is None else enc.image_inputs["pixel_values"][b:b + 1]
-            key, feats = self._idefics_features(pv, 1)
-            img_mask = torch.tensor(enc.image_masks[b][a], device=dev)[None, :, None]
-            return {key: feats, "image_attention_mask": img_mask}
+        if self.cross_attention is not None:
+            return self.cross_attention.prompt_inputs(enc, b, a, self._dtype, self._device)
         if enc.image_inputs is None:
             return {}
         return self._model_images({k: v[b:b + 1] for k, v in enc.image_inputs.items()})
 
     def _score_prefix(self, enc: EncodedStates) -> ScoreOutput:
-        self._check_prefix_attention()  # also when ``mode`` was switched after __init__
+        # Also when ``mode`` was switched after __init__.
+        _check_prefix_attention(self._text_config())
         dev = self._device
         packed = self._pack(enc)
         mask = self._packed_mask(packed)
@@ -675,13 +671,13 @@ class ActionScorer:
             for b, st in enumerate(lower):
                 start[b, :st.hidden.shape[0]] = st.hidden.to(dev)
             feats = None
-            if self.family.cross_attends_image and enc.image_inputs is not None:
+            if self.cross_attention is not None and enc.image_inputs is not None:
                 feats = torch.stack([st.image_features for st in lower]).to(dev, self._dtype)
             extra = self._prefix_extras(enc, packed, image_features=feats)
             with self.frozen_lower.replay(start):
                 hidden = self._run(packed.ids.to(dev), mask, packed.rope_pos.to(dev),
                                    extra).last_hidden_state
-        value_h = self._value_features(hidden, enc.value_pos)  # (B, H) or (B, 2H)
+        value_h = _value_features(hidden, enc.value_pos, self.value_input)  # (B, H) or (B, 2H)
         tb, tsrc, tp, trow = packed.targets.to(dev)  # (4, N): one copy
         lp = self._token_logprobs(hidden[tb, tsrc], packed.ids.to(dev)[tb, tp])  # (N,)
         b_count, a_count = enc.batch_size, enc.num_actions
@@ -708,10 +704,8 @@ class ActionScorer:
             self._run(sub_packed.ids.to(dev), sub_mask, sub_packed.rope_pos.to(dev), extra)
         hidden = kept[0]  # (B', L', H)
         feats = None
-        if self.family.cross_attends_image and sub.image_inputs is not None:
-            key = next(k for k in ("perceiver_embeddings", "image_encoder_embeddings")
-                       if k in extra)
-            feats = extra[key]  # (B', S, D)
+        if self.cross_attention is not None and sub.image_inputs is not None:
+            feats = self.cross_attention.kept_features(extra)  # (B', S, D)
         for j, b in enumerate(missing):
             n = len(sub_packed.rows[j])
             known[b] = LowerState(
@@ -772,40 +766,9 @@ class ActionScorer:
         same_action = (key == query) & (query >= 0)
         allowed = causal & (sees_prefix | same_action)  # (B, L, L)
         if self.family.bidirectional_image and packed.has_images:
-            allowed |= self._same_image(ids_d)
+            allowed |= _same_image(ids_d, self._image_token_id())
         allowed |= torch.eye(lmax, dtype=torch.bool, device=dev)  # padding sees itself (no NaN)
-        return self._layer_masks(allowed, packed.pos.to(dev))
-
-    def _same_image(self, ids: torch.Tensor) -> torch.Tensor:
-        """(B, L, L) True where query and key are tokens of the same image: each run of
-        image tokens is one image (as Gemma 3's ``get_block_sequence_ids_for_mask``)."""
-        img = ids == self._image_token_id()  # (B, L)
-        starts = img & ~torch.nn.functional.pad(img, (1, 0))[:, :-1]
-        block = torch.where(img, starts.long().cumsum(1), 0)  # 1, 2, ... on images, 0 else
-        return (block[:, :, None] == block[:, None, :]) & (block[:, :, None] > 0)
-
-    def _layer_masks(self, allowed: torch.Tensor, pos: torch.Tensor) -> Any:
-        """The additive 4D mask (B, 1, L, L), or one per layer type when the text model
-        has sliding-window layers: a prepared 4D mask is used as-is for every layer, so
-        the window (``key > query - window`` in the model's masks) is applied here, on
-        the unpacked positions ``pos`` (B, L)."""
-        dtype, dev = self._dtype, self._device
-
-        def additive(ok: torch.Tensor) -> torch.Tensor:
-            return torch.zeros(ok.shape, dtype=dtype, device=dev).masked_fill(
-                ~ok.to(dev), torch.finfo(dtype).min)[:, None]  # (B, 1, L, L)
-
-        text_cfg = self._text_config()
-        types = set(getattr(text_cfg, "layer_types", None) or ())
-        window = getattr(text_cfg, "sliding_window", None)
-        if "sliding_attention" not in types or not window:
-            return additive(allowed)
-        if types - {"full_attention", "sliding_attention"}:
-            raise VlmAgentError(f"prefix scoring cannot build masks for layer types "
-                                f"{sorted(types)}; use --scoring full")
-        near = (pos[:, :, None] - pos[:, None, :]) < window  # (B, L, L)
-        return {"full_attention": additive(allowed),
-                "sliding_attention": additive(allowed & near)}
+        return _layer_masks(allowed, packed.pos.to(dev), self._text_config(), self._dtype, dev)
 
     def _mrope_positions(self, ids: torch.Tensor, pos: torch.Tensor, segment: torch.Tensor,
                          plen: list[int], images: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -836,21 +799,11 @@ class ActionScorer:
 
     def _prefix_extras(self, enc: EncodedStates, packed: _Packed,
                        image_features: torch.Tensor | None = None) -> dict[str, Any]:
-        """The packed rows' image inputs (Idefics v1: features, computed here unless given,
-        and the per-token image mask)."""
-        dev = self._device
-        if self.family.cross_attends_image:
-            pv = None if enc.image_inputs is None else enc.image_inputs["pixel_values"]
-            if image_features is None:
-                key, feats = self._idefics_features(pv, enc.batch_size)
-            else:
-                key, feats = self._idefics_feature_key(), image_features
-            img = torch.zeros(enc.batch_size, packed.ids.shape[1], 1, dtype=torch.long)
-            for b, row in enumerate(packed.rows):
-                masks, p = enc.image_masks[b], packed.plen[b]
-                flat = masks[0][:p] + [m for mask in masks for m in mask[p:]]
-                img[b, :len(row), 0] = torch.tensor(flat, dtype=torch.long)
-            return {key: feats, "image_attention_mask": img.to(dev)}
+        """The packed rows' image inputs (a cross-attending family: ``image_features``, kept
+        with the states, or computed, and the per-token image mask)."""
+        if self.cross_attention is not None:
+            return self.cross_attention.packed_inputs(enc, packed, self._dtype, self._device,
+                                                      image_features)
         if enc.image_inputs is None:
             return {}
         return self._model_images(enc.image_inputs)

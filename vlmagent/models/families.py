@@ -43,12 +43,22 @@ class Family:
     image_text: str = "<image>"
     #: True when the processor turns ``image_text`` into the image tokens itself; False
     #: for Idefics v1, whose processor takes interleaved lists instead, so vlmagent
-    #: tokenizes the prompt string itself and builds the image inputs.
+    #: tokenizes the prompt string itself and builds the image inputs (which it knows how
+    #: to do for a family that ``cross_attends_image`` only).
     processor_expands_image: bool = True
     #: The image enters through gated cross-attention (Idefics v1): vlmagent runs the
     #: vision tower (and resampler) itself, once per state, passes the features to the
-    #: forward, and gives every token a mask saying whether it may attend to the image.
+    #: forward, and gives every token a mask saying whether it may attend to the image
+    #: (:mod:`vlmagent.models.cross_attention`). Its config says the rest, as Idefics v1's
+    #: does: a gated cross-attention block before every ``cross_layer_interval``-th
+    #: decoder layer, and a perceiver resampler (``perceiver_config``) after the vision
+    #: tower when ``use_resampler``; the text holds one token per image, the model reads
+    #: the resampler's latents (else the tower's sequence).
     cross_attends_image: bool = False
+    #: The vocabulary has ``config.additional_vocab_size`` tokens beyond ``vocab_size``
+    #: (Idefics v1's decoupled embeddings: the output head gives their logits too, from a
+    #: second linear map, ``IdeficsDecoupledLinear.additional_fc``).
+    additional_vocab: bool = False
     #: Multimodal RoPE (Qwen2-VL, Qwen2.5-VL, Qwen3-VL): text positions are 3-D (temporal,
     #: height, width) from the model's ``get_rope_index``; an image of h x w merged
     #: patches advances them by max(h, w), not by its token count.
@@ -71,6 +81,11 @@ class Family:
     #: the same for images, used when ``AutoProcessor`` fails.
     needs_processor_fallback: bool = False
 
+    def __post_init__(self) -> None:
+        if not self.processor_expands_image and not self.cross_attends_image:
+            raise ValueError(f"family {self.name!r}: vlmagent builds image inputs itself only "
+                             "for a family that cross-attends to the image")
+
 
 _QKV = r"(q_proj|k_proj|v_proj)"
 
@@ -85,6 +100,7 @@ FAMILIES: dict[str, Family] = {
             image_text="<fake_token_around_image><image><fake_token_around_image>",
             processor_expands_image=False,
             cross_attends_image=True,
+            additional_vocab=True,
         ),
         Family("idefics2", ("idefics2",), True, rf".*text_model.*\.{_QKV}"),
         Family("idefics3", ("idefics3",), True, rf".*text_model.*\.{_QKV}"),

@@ -97,6 +97,7 @@ class RowTokens:
         return [self.prefix + c for c in self.continuations]
 
 
+from vlmagent.models.families import get_family  # noqa: E402
 from vlmagent.models.families import text_config as _text_config  # noqa: E402
 
 
@@ -115,15 +116,16 @@ def _qwen_tokens(config: Any, image_size: int) -> tuple[int, int]:
 def image_tokens(family: str, config: Any, image_size: int) -> tuple[int, int, int]:
     """(decoder tokens, vision tower tokens, cross-attention tokens) one image costs.
 
-    From the config alone, for an env image of ``image_size`` pixels: Idefics v1 puts one
-    ``<image>`` token (between two ``<fake_token_around_image>``) in the text and
-    cross-attends to the perceiver's latents; Idefics2 puts its perceiver's latents in
-    the sequence; Idefics3/SmolVLM a tile's patches after pixel shuffle
-    (no image splitting); LLaVA its patches; Qwen-VL its merged patches at the env's
+    From the config alone, for an env image of ``image_size`` pixels: a family that
+    cross-attends to the image (Idefics v1) puts one ``<image>`` token (between two
+    ``<fake_token_around_image>``) in the text and cross-attends to the perceiver's
+    latents (or the vision tower's sequence without a resampler); Idefics2 puts its
+    perceiver's latents in the sequence; Idefics3/SmolVLM a tile's patches after pixel
+    shuffle (no image splitting); LLaVA its patches; Qwen-VL its merged patches at the env's
     image size; Gemma 3 ``mm_tokens_per_image``.
     """
     vc = _vision_config(config)
-    if family == "idefics":
+    if get_family(family).cross_attends_image:
         side = int(vc.image_size) // int(vc.patch_size)
         latents = (int(config.perceiver_config.resampler_n_latents)
                    if config.use_resampler else side * side + 1)
@@ -224,13 +226,14 @@ def _text_layer_bytes(config: Any, family: str, e: int) -> float:
 def _text_layers(config: Any, family: str) -> int:
     tc = _text_config(config)
     n = int(tc.num_hidden_layers)
-    if family == "idefics":
+    if get_family(family).cross_attends_image:  # + the gated cross-attention blocks
         n += n // int(getattr(config, "cross_layer_interval", 1) or 1)
     return n
 
 
 def _vision_bytes(config: Any, family: str, tokens: int, e: int) -> float:
-    """Bytes one image keeps for backward in the vision tower (+ Idefics' resampler)."""
+    """Bytes one image keeps for backward in the vision tower (+ the perceiver resampler of a
+    family that cross-attends to the image, Idefics v1)."""
     vc = _vision_config(config)
     if vc is None or tokens == 0:
         return 0.0
@@ -238,7 +241,7 @@ def _vision_bytes(config: Any, family: str, tokens: int, e: int) -> float:
     i = int(getattr(vc, "intermediate_size", 4 * h))
     layers = int(getattr(vc, "num_hidden_layers", None) or getattr(vc, "depth", 0))
     total = layers * tokens * (2 * h * e + 4 * h * e + i * e)
-    if family == "idefics" and getattr(config, "use_resampler", False):
+    if get_family(family).cross_attends_image and getattr(config, "use_resampler", False):
         pc = config.perceiver_config
         ctx = tokens + int(pc.resampler_n_latents)
         total += int(pc.resampler_depth) * ctx * (2 * h * e + 4 * h * e + 4 * h * e)
@@ -270,7 +273,7 @@ def activation_estimate(family: str, config: Any, rows: RowTokens, sites: Sequen
     tc = _text_config(config)
     e = int(dtype_bytes)
     hidden, vocab = int(tc.hidden_size), int(tc.vocab_size)
-    if family == "idefics":
+    if get_family(family).additional_vocab:
         vocab += int(getattr(config, "additional_vocab_size", 0) or 0)
     lengths = [rows.packed] if mode == "prefix" else rows.full
     tokens = sum(lengths)  # text tokens of one state's rows
