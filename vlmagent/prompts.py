@@ -20,6 +20,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from vlmagent.answers import DEFAULT_INSTRUCTION, instruction
 from vlmagent.errors import VlmAgentError
 from vlmagent.models.families import Family
 
@@ -45,6 +46,18 @@ class Prompt:
     has_image: bool
     #: Whether the tokenizer should add its special tokens (False when the text already
     #: starts with them, e.g. from a chat template).
+    add_special_tokens: bool
+
+
+@dataclass(frozen=True)
+class GenerationPrompt:
+    """The prompt a generating policy continues (:meth:`PromptBuilder.generation_prompt`)."""
+
+    #: The full text, up to where the model starts writing.
+    text: str
+    #: Character index just after the state prompt.
+    state_end: int
+    has_image: bool
     add_special_tokens: bool
 
 
@@ -126,18 +139,21 @@ class PromptBuilder:
         bos = self.tokenizer.bos_token or ""
         return head if head.startswith(bos) else bos + head
 
+    def _head(self, user: str) -> tuple[str, bool]:
+        """The text up to the assistant's turn for the user turn ``user``, and whether the
+        tokenizer adds its special tokens to it."""
+        if self.chat_template:
+            head = self._user_turn_chat(user)
+            if not self.family.processor_expands_image:
+                head = self._idefics_chat_fixup(head)
+            return head, False
+        # The Idefics v1 head carries its own <s>, as its processor does.
+        return self._user_turn_plain(user), self.family.name != "idefics"
+
     def build(self, text: str, actions: Sequence[str]) -> list[Prompt]:
         """One :class:`Prompt` per action for one state description."""
         state = self.state_prompt(text)
-        if self.chat_template:
-            head = self._user_turn_chat(state)
-            add_special = False
-            if not self.family.processor_expands_image:
-                head = self._idefics_chat_fixup(head)
-        else:
-            head = self._user_turn_plain(state)
-            # The Idefics v1 head carries its own <s>, as its processor does.
-            add_special = self.family.name != "idefics"
+        head, add_special = self._head(state)
         pos = head.rfind(state) if state else -1
         state_end = pos + len(state) if pos >= 0 else len(head)
         # The assistant turn starts with a space unless the header ends in whitespace.
@@ -155,6 +171,20 @@ class PromptBuilder:
                 add_special_tokens=add_special,
             ))
         return prompts
+
+    def generation_prompt(self, text: str, actions: Sequence[str],
+                          template: str = DEFAULT_INSTRUCTION) -> GenerationPrompt:
+        """The prompt of a generating policy for one state description: the same image and
+        state prompt as :meth:`build`'s, then the instruction to think and answer in the
+        format of :mod:`vlmagent.answers` (naming ``actions``) in the same user turn, up to
+        the opening of the assistant's turn, where the model writes."""
+        state = self.state_prompt(text)
+        ask = instruction(actions, template)
+        user = f"{state} {ask}" if state else ask
+        head, add_special = self._head(user)
+        pos = head.rfind(user)
+        state_end = pos + len(state) if state and pos >= 0 else len(head)
+        return GenerationPrompt(head, state_end, self.use_image, add_special)
 
     def describe(self) -> dict[str, Any]:
         return {

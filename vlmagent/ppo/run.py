@@ -115,16 +115,14 @@ class Run:
         c["episodes"] += len(episodes)
         return episodes
 
-    def save(self, path: Path, gather_ranks: bool = True) -> Path:
+    def save(self, path: Path) -> Path:
         """Checkpoint the run at ``path`` (every process calls this: the processes'
         states are gathered; the main one writes)."""
-        mine = [self._rank_state()]
-        ranks = gather(mine, self.world) if gather_ranks else mine
+        ranks = gather([self._rank_state()], self.world)
         if self.is_main:
             self.checkpoints.save(path, dict(self.counters), self.optimizer, self.scheduler,
                                   ranks)
-        if gather_ranks:
-            self.acc.wait_for_everyone()
+        self.acc.wait_for_everyone()
         self.saved_step = self.counters["global_step"]
         return path
 
