@@ -11,8 +11,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "vlmagent"
 RUN_FILES = {"metrics.jsonl", "eval.jsonl", "heldout.json", "result.json", ".lock"}
 RUN_FOLDERS = {"final", "checkpoints", "tensorboard", "config.json"}
 #: Modules about Hugging Face model folders, whose own ``config.json`` is not a run's.
-MODEL_FOLDER_MODULES = {"models/loading.py", "pretrain/train.py", "pretrain/corpus.py",
-                        "testing/tiny.py"}
+MODEL_FOLDER_MODULES = {"models/loading.py", "pretrain/train.py"}
 MAX_PPO_FUNCTION_LINES = 80
 
 
@@ -88,8 +87,8 @@ def test_the_cycle_finder_finds_a_loop() -> None:
 def test_no_module_imports_one_that_imports_it_back() -> None:
     modules = _modules()
     graph = {name: _imports(name, path, modules) for name, path in modules.items()}
-    assert "vlmagent.ppo.trainer" in graph["vlmagent.runs"] | graph["vlmagent.grid"] | {
-        m for ms in graph.values() for m in ms}  # the graph sees function-level imports
+    # runs.py imports the trainer inside functions only: the graph must see those too.
+    assert "vlmagent.ppo.trainer" in graph["vlmagent.runs"]
     assert _cycles(graph) == []
 
 

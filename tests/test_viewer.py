@@ -341,6 +341,18 @@ def test_train_html_needs_a_final_evaluation(tmp_path) -> None:
     assert not (tmp_path / "run").exists()
 
 
+def test_resume_html_needs_the_runs_final_evaluation_before_training(tmp_path) -> None:
+    run = tmp_path / "run"
+    res = invoke("train", "--env", "frozenlake", "--agent", "cnn", "--cnn-image-size", "40",
+                 "--num-envs", "2", "--num-steps", "16", "--total-steps", "32",
+                 "--final-eval-episodes", "0", "--out", run, "--json")
+    assert res.exit_code == 0, res.output
+    before = (run / "metrics.jsonl").read_text()
+    res = invoke("train", "--resume", run, "--total-steps", "64", "--html", tmp_path / "t.html")
+    assert res.exit_code == 2 and "--final-eval-episodes" in res.output, res.output
+    assert (run / "metrics.jsonl").read_text() == before  # refused before training
+
+
 def test_compare_html_holds_the_figure_tables_and_findings(zeroshot_pages, tmp_path) -> None:
     from vlmagent.compare import (
         FINDINGS_COLUMNS,

@@ -123,12 +123,12 @@ def continue_training(
 ) -> Any:
     """Resume ``run_dir`` exactly from its latest checkpoint, then write the closing
     reports as :func:`start_training` does."""
-    from vlmagent.ppo.trainer import resume
+    from vlmagent.ppo.trainer import read_run_config, resume
 
     if not Path(run_dir).exists():
         raise VlmAgentError(f"nothing to resume: {run_dir} does not exist")
     if html is not None:
-        check_closing_reports(None, html)
+        check_closing_reports(read_run_config(RunDir.of(run_dir))[1], html)
     result = resume(run_dir, total_steps=total_steps, on_update=on_update,
                     tensorboard=tensorboard)
     return closing_reports(result, html)
@@ -136,13 +136,13 @@ def continue_training(
 
 def check_closing_reports(config: Any, html: Path | None) -> None:
     """Refuse, before training, an episode page that cannot be written (``config``: the
-    run's settings; None when not known yet)."""
+    run's PPO settings)."""
     if html is None:
         return
     from vlmagent.viewer import check_html_path
 
     check_html_path(html)
-    if config is not None and config.final_eval_episodes < 1:
+    if config.final_eval_episodes < 1:
         raise VlmAgentError("--html shows the closing held-out evaluation: it needs "
                             "--final-eval-episodes of at least 1")
 
@@ -151,11 +151,11 @@ def closing_reports(result: Any, html: Path | None = None) -> Any:
     """After a completed run (main process): the final policy against the starting one on
     ``final_eval_episodes`` held-out episodes, the same for both (``heldout.json``), and
     with ``html`` the final policy's first :data:`HTML_EPISODES` of them as an episode page
-    (:mod:`vlmagent.viewer`). Returns ``result`` with both."""
+    (:mod:`vlmagent.viewer`; checked before training by :func:`check_closing_reports`).
+    Returns ``result`` with both."""
     config = result.config
     if result.interrupted or not result.is_main or config is None:
         return result
-    check_closing_reports(config, html)
     if config.final_eval_episodes < 1:
         return result
     from vlmagent.fileio import json_safe, write_json_atomic

@@ -82,8 +82,8 @@ from vlmagent.ppo.update import NonFiniteUpdate, exact_kl, ppo_update
 from vlmagent.rundir import RunDir, enclosing_checkpoint, latest_checkpoint
 from vlmagent.seeding import seed_everything
 
-__all__ = ["TIMING_KEYS", "TrainResult", "exact_kl", "ppo_iteration", "ppo_update", "resume",
-           "rollout_advantages", "train", "train_loop"]
+__all__ = ["TIMING_KEYS", "TrainResult", "exact_kl", "ppo_iteration", "ppo_update",
+           "read_run_config", "resume", "rollout_advantages", "train", "train_loop"]
 
 #: metrics.jsonl keys that depend on wall-clock time or on the machine's load (differ
 #: between identical runs): steps/s, and the torch thread count (:mod:`vlmagent.threads`).
@@ -339,17 +339,8 @@ def resume(
     """
     path = Path(run_dir)
     run = RunDir.of(path)
-    ckpt = None
-    if not (run.is_run and not run.has_checkpoint):
-        ckpt = latest_checkpoint(path)
-        run = run if run.is_run else RunDir.of(ckpt.path)
-    if not run.is_run:
-        raise VlmAgentError(f"{run} has no {run.config.name}; is it a training run directory?")
-    try:
-        run_config = json.loads(run.config.read_text())
-        config = PPOConfig.from_dict(run_config["ppo"])
-    except (json.JSONDecodeError, KeyError, TypeError) as exc:
-        raise VlmAgentError(f"{run.config} is malformed: {exc}") from None
+    ckpt = None if run.is_run and not run.has_checkpoint else latest_checkpoint(path)
+    run_config, config = read_run_config(run)
     if total_steps is not None:
         config = replace(config, total_steps=int(total_steps))
     env_options = dict(run_config.get("env_options") or {})
@@ -363,6 +354,17 @@ def resume(
     return _train(agent, run_config["env"], config, run, env_options=env_options,
                   fresh=False, resume_state=state, on_update=on_update, tensorboard=tensorboard,
                   accelerator=accelerator, on_finish=on_finish)
+
+
+def read_run_config(run: RunDir) -> tuple[dict[str, Any], PPOConfig]:
+    """A run's ``config.json`` and the PPO settings in it."""
+    if not run.is_run:
+        raise VlmAgentError(f"{run} has no {run.config.name}; is it a training run directory?")
+    try:
+        run_config = json.loads(run.config.read_text())
+        return run_config, PPOConfig.from_dict(run_config["ppo"])
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise VlmAgentError(f"{run.config} is malformed: {exc}") from None
 
 
 def _train(agent: Agent, env_name: str, config: PPOConfig, run_dir: RunDir, *,

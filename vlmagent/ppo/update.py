@@ -84,10 +84,14 @@ class UpdateBatch:
     old_all: torch.Tensor | None
     """(samples, actions): every action's log-probability at rollout time."""
     norm_per_minibatch: bool
+    signal: float
+    """Taking-part samples with a non-zero advantage (before any normalization)."""
 
     @classmethod
     def build(cls, rollout: Rollout, adv: Advantages, config: PPOConfig, device: Any
               ) -> UpdateBatch:
+        """The batch, its advantages normalized once over every taking-part sample when
+        ``norm_adv_scope`` is ``batch`` (the others stay as they were, unused)."""
         valid = _flat(rollout.valid).numpy()
         weights = None if adv.weights is None else _flat(adv.weights).to(device)
         if weights is not None:
@@ -96,29 +100,28 @@ class UpdateBatch:
         if rollout.action_log_probs is not None:
             old_all = rollout.action_log_probs.reshape(-1, rollout.action_log_probs.shape[-1])
             old_all = old_all.to(device)
+        inds = np.flatnonzero(valid)
+        advantages = _flat(adv.advantages).to(device)
+        picked = torch.as_tensor(inds, dtype=torch.long)
+        signal = float((advantages[picked] != 0).sum())
         normalize = config.norm_adv and not config.estimator.normalized
-        return cls(rollout, np.flatnonzero(valid), _flat(rollout.actions).to(device),
+        if normalize and config.norm_adv_scope == "batch":
+            advantages = advantages.clone()
+            advantages[picked] = normalize_advantages(advantages[picked])
+        return cls(rollout, inds, _flat(rollout.actions).to(device),
                    _flat(rollout.logprobs).to(device), _flat(rollout.values).to(device),
-                   _flat(adv.advantages).to(device), _flat(adv.returns).to(device), weights,
-                   old_all, normalize and config.norm_adv_scope == "minibatch")
-
-    @property
-    def signal(self) -> float:
-        """Samples with a non-zero advantage."""
-        picked = self.advantages[torch.as_tensor(self.inds, dtype=torch.long)]
-        return float((picked != 0).sum())
-
-    def normalize_once(self) -> None:
-        """Normalize the advantages over every taking-part sample (``norm_adv_scope`` =
-        ``batch``); the others stay as they were and unused."""
-        self.advantages = self.advantages.clone()
-        self.advantages[self.inds] = normalize_advantages(self.advantages[self.inds])
+                   advantages, _flat(adv.returns).to(device), weights, old_all,
+                   normalize and config.norm_adv_scope == "minibatch", signal)
 
 
 class MinibatchLoss(NamedTuple):
     loss: torch.Tensor
     terms: tuple[torch.Tensor, ...]
     """The values of :data:`LOSS_KEYS`, in that order."""
+
+    @property
+    def approx_kl(self) -> float:
+        return float(self.terms[LOSS_KEYS.index("approx_kl")])
 
 
 def minibatch_loss(agent: Agent, batch: UpdateBatch, mb: np.ndarray, config: PPOConfig
@@ -175,9 +178,6 @@ def ppo_update(agent: Agent, optimizer: torch.optim.Optimizer | None,
     sums = _Sums()
     if not any_process(batch.signal > 0, world):  # rule "no signal"
         return _update_stats(sums, batch, adv, config, world, skipped=True)
-    normalize = config.norm_adv and not config.estimator.normalized
-    if normalize and not batch.norm_per_minibatch:
-        batch.normalize_once()
     for _epoch in range(config.update_epochs):
         epoch_kl = torch.zeros(2)  # (sum of approx_kl * n, n)
         minibatches = np.array_split(perm_rng.permutation(batch.inds), config.num_minibatches)
@@ -213,8 +213,7 @@ def _accumulate(agent: Agent, optimizer: torch.optim.Optimizer | None, batch: Up
         if out.loss.requires_grad:
             (out.loss / len(group)).backward()
         sums.add(out, len(mb))
-        epoch_kl += torch.tensor([float(out.terms[LOSS_KEYS.index("approx_kl")]) * len(mb),
-                                  len(mb)])
+        epoch_kl += torch.tensor([out.approx_kl * len(mb), len(mb)])
     return True
 
 
