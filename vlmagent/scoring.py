@@ -530,6 +530,55 @@ class ActionScorer:
             image_masks = self.cross_attention.token_masks(seqs, use_image)
         return EncodedStates(seqs, starts, ends, values, words, image_inputs, image_masks)
 
+    def encode_generation(self, images: Any, prompts: Sequence[Any]) -> EncodedStates:
+        """Tokenize B generation prompts (:class:`~vlmagent.prompts.GenerationPrompt`),
+        image tokens expanded as for scoring, as states with one empty continuation
+        (``act_start == act_end`` = the prompt's length): the generating policy appends the
+        tokens it writes (:func:`with_continuations`)."""
+        b_count = len(prompts)
+        add_special = prompts[0].add_special_tokens
+        enc = self.tokenizer([p.text for p in prompts], add_special_tokens=add_special,
+                             return_offsets_mapping=True)
+        ids = [list(x) for x in enc["input_ids"]]
+        offs = [list(x) for x in enc["offset_mapping"]]
+        use_image = prompts[0].has_image
+        pil = [_to_pil(images[b]) for b in range(b_count)] if use_image else None
+        image_inputs = None
+        heads: list[list[int]] = [[] for _ in range(b_count)]
+        cut = [0] * b_count
+        if use_image and self.family.processor_expands_image:
+            image_inputs, heads, cut = self._expand_images([[p] for p in prompts], ids, offs,
+                                                           pil, add_special)
+        elif use_image:
+            image_inputs = self.cross_attention.pixel_inputs(pil)
+        seqs, values = [], []
+        for b, p in enumerate(prompts):
+            seq = heads[b] + ids[b][cut[b]:]
+            state_tokens = _overlapping(offs[b], 0, p.state_end)
+            vpos = state_tokens[-1] if state_tokens else len(ids[b]) - 1
+            values.append(vpos if vpos < cut[b] else vpos + len(heads[b]) - cut[b])
+            seqs.append([seq])
+        ends = [[len(row[0])] for row in seqs]
+        image_masks = None
+        if self.cross_attention is not None:
+            image_masks = self.cross_attention.token_masks(seqs, use_image)
+        return EncodedStates(seqs, [list(e) for e in ends], ends, values, [[1]] * b_count,
+                             image_inputs, image_masks)
+
+    def with_continuations(self, enc: EncodedStates, tokens: Sequence[Sequence[int]]
+                           ) -> EncodedStates:
+        """``enc`` (from :meth:`encode_generation`) with each state's continuation set to
+        ``tokens[b]``: what teacher forcing scores."""
+        seqs = [[row[0][:start[0]] + list(t)]
+                for row, start, t in zip(enc.seqs, enc.act_start, tokens, strict=True)]
+        image_masks = None
+        if self.cross_attention is not None:
+            use_image = enc.image_inputs is not None
+            image_masks = self.cross_attention.token_masks(seqs, use_image)
+        return EncodedStates(seqs, [list(s) for s in enc.act_start],
+                             [[len(row[0])] for row in seqs], list(enc.value_pos),
+                             [[1] for _ in seqs], enc.image_inputs, image_masks)
+
     def _expand_images(self, prompts, ids, offs, pil, add_special):
         """Processor ids of each state's first prompt; returns (inputs, heads, cut)."""
         b_count, a_count = len(prompts), len(prompts[0])
@@ -652,6 +701,21 @@ class ActionScorer:
         return self._model_images({k: v[b:b + 1] for k, v in enc.image_inputs.items()})
 
     def _score_prefix(self, enc: EncodedStates) -> ScoreOutput:
+        hidden, packed, lower = self._prefix_hidden(enc)
+        dev = self._device
+        value_h = _value_features(hidden, enc.value_pos, self.value_input)  # (B, H) or (B, 2H)
+        tb, tsrc, tp, trow = packed.targets.to(dev)  # (4, N): one copy
+        lp = self._token_logprobs(hidden[tb, tsrc], packed.ids.to(dev)[tb, tp])  # (N,)
+        b_count, a_count = enc.batch_size, enc.num_actions
+        sums = torch.zeros(b_count * a_count, device=dev, dtype=lp.dtype).index_add(0, trow, lp)
+        out = self._finish(sums.view(b_count, a_count), enc, value_h)
+        out.lower = lower
+        return out
+
+    def _prefix_hidden(self, enc: EncodedStates) -> tuple[torch.Tensor, _Packed,
+                                                          list[LowerState] | None]:
+        """The last hidden states (B, L, H) of ``enc``'s packed rows, the rows, and the
+        states' :class:`LowerState` (when the layers below the adapters are frozen)."""
         # Also when ``mode`` was switched after __init__.
         _check_prefix_attention(self._text_config())
         dev = self._device
@@ -677,14 +741,32 @@ class ActionScorer:
             with self.frozen_lower.replay(start):
                 hidden = self._run(packed.ids.to(dev), mask, packed.rope_pos.to(dev),
                                    extra).last_hidden_state
-        value_h = _value_features(hidden, enc.value_pos, self.value_input)  # (B, H) or (B, 2H)
-        tb, tsrc, tp, trow = packed.targets.to(dev)  # (4, N): one copy
-        lp = self._token_logprobs(hidden[tb, tsrc], packed.ids.to(dev)[tb, tp])  # (N,)
-        b_count, a_count = enc.batch_size, enc.num_actions
-        sums = torch.zeros(b_count * a_count, device=dev, dtype=lp.dtype).index_add(0, trow, lp)
-        out = self._finish(sums.view(b_count, a_count), enc, value_h)
+        return hidden, packed, lower
+
+    def continuation_logprobs(self, enc: EncodedStates, warp: Any
+                              ) -> tuple[torch.Tensor, torch.Tensor, ScoreOutput]:
+        """Teacher forcing of one continuation per state (``enc`` has one "action" per
+        state: a generated token sequence, :meth:`encode_generation` + the tokens): the
+        packed forward of prefix scoring, each continuation token's log-probability under
+        ``warp`` (logits (N, V) fp32 -> log-probabilities (N, V), the sampler's own
+        transform), the per-token entropy of the warped distribution, both (N,) in the
+        order of the states' tokens, and the value head's input (in the returned
+        :class:`ScoreOutput`, whose ``log_likelihoods`` are the plain sums)."""
+        if enc.num_actions != 1:
+            raise ValueError("teacher forcing takes one continuation per state")
+        hidden, packed, lower = self._prefix_hidden(enc)
+        dev = self._device
+        value_h = _value_features(hidden, enc.value_pos, self.value_input)
+        tb, tsrc, tp, trow = packed.targets.to(dev)
+        logits = head_logits(self._lm_head(), hidden[tb, tsrc]).float()  # (N, V)
+        logp = warp(logits)
+        lp = logp.gather(-1, packed.ids.to(dev)[tb, tp][:, None]).squeeze(-1)  # (N,)
+        entropy = -torch.where(torch.isfinite(logp), logp.exp() * logp,
+                               torch.zeros((), device=dev)).sum(-1)
+        sums = torch.zeros(enc.batch_size, device=dev, dtype=lp.dtype).index_add(0, trow, lp)
+        out = self._finish(sums.view(-1, 1), enc, value_h)
         out.lower = lower
-        return out
+        return lp, entropy, out
 
     def _lower_states(self, enc: EncodedStates, packed: _Packed, mask: Any
                       ) -> list[LowerState]:

@@ -28,7 +28,7 @@ class AgentKind:
 
 
 AGENTS: dict[str, AgentKind] = {
-    "vlm": AgentKind("vlm", "vlmagent.agents.vlm", "VLMAgent", trains=True),
+    "vlm": AgentKind("vlm", "vlmagent.agents.generate", "VLMPolicies", trains=True),
     "cnn": AgentKind("cnn", "vlmagent.agents.cnn", "CNNAgent", trains=True),
     "random": AgentKind("random", "vlmagent.agents.random", "RandomAgent", trains=False),
 }

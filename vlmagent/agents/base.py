@@ -47,6 +47,46 @@ class Inspection:
     model_images: list[np.ndarray | None]
 
 
+@dataclass
+class Decision:
+    """What a policy decided for a batch of B observations (:meth:`Agent.decide`)."""
+
+    #: (B,) the env actions.
+    actions: torch.Tensor
+    #: (B,) log-probability of what was sampled: the action, or for a generating policy the
+    #: written sequence (:mod:`vlmagent.generation`).
+    logprobs: torch.Tensor
+    #: (B,) value estimates.
+    values: torch.Tensor
+    #: (B, A) every action's log-probability (for PPO's exact KL); None for a policy
+    #: that writes its action (no closed form over the actions).
+    all_logprobs: torch.Tensor | None
+    #: Per observation, what a generating policy wrote
+    #: (:class:`vlmagent.generation.Generated`); None for the other policies.
+    samples: list[Any] | None = None
+
+    @property
+    def invalid(self) -> torch.Tensor:
+        """(B,) True where the policy gave no valid action (the fallback was taken)."""
+        if self.samples is None:
+            return torch.zeros(len(self.actions), dtype=torch.bool)
+        return torch.tensor([not s.valid for s in self.samples], dtype=torch.bool)
+
+
+@dataclass
+class Choice:
+    """An evaluation step's actions (:meth:`Agent.choose`) and what the viewer shows."""
+
+    actions: list[int]
+    #: (B, A) the action probabilities the actions were drawn from (None: a policy that
+    #: writes its action).
+    probs: torch.Tensor | None
+    #: The batch's :class:`Inspection` when asked for.
+    inspection: Inspection | None = None
+    #: Per observation, what a generating policy wrote (None for the other policies).
+    samples: list[Any] | None = None
+
+
 class Agent(nn.Module):
     """Base class of all policies. Subclasses set ``action_names`` and implement ``policy``."""
 
@@ -57,6 +97,9 @@ class Agent(nn.Module):
     #: What ``policy``'s logits are, when they are more than logits (the VLM's: each
     #: action's log-likelihood); None for plain logits.
     score_name: str | None = None
+    #: Whether the policy writes its action (:mod:`vlmagent.generation`) instead of
+    #: giving a distribution over the actions.
+    generates: bool = False
 
     def __init__(self, action_names: Sequence[str]) -> None:
         super().__init__()
@@ -87,13 +130,40 @@ class Agent(nn.Module):
     @torch.no_grad()
     def act_full(
         self, obs: Obs, greedy: bool = False
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """:meth:`act` plus the log-probabilities of every action, (B, A): what PPO keeps
         to measure the exact KL between the rollout's policy and the updated one."""
+        d = self.decide(obs, greedy)
+        return d.actions, d.logprobs, d.values, d.all_logprobs
+
+    @torch.no_grad()
+    def decide(self, obs: Obs, greedy: bool = False) -> Decision:
+        """The rollout's step: sample (or, with ``greedy``, take the most likely) action for
+        each observation, with what PPO keeps of it (:class:`Decision`)."""
         logits, values = self.policy(obs)
         dist = Categorical(logits=logits.float())
         actions = logits.argmax(-1) if greedy else dist.sample()
-        return actions, dist.log_prob(actions), values.float(), dist.logits
+        return Decision(actions, dist.log_prob(actions), values.float(), dist.logits)
+
+    def choose(self, obs: Obs, generators: Sequence[torch.Generator], greedy: bool = False,
+               inspect: bool = False) -> Choice:
+        """An evaluation step: row ``b``'s action drawn with ``generators[b]`` (each
+        episode its own generator, so results do not depend on batching), or the most
+        likely one with ``greedy``; with ``inspect`` also the batch's :meth:`inspect`,
+        from the same forward."""
+        seen = self.inspect(obs) if inspect else None
+        probs = seen.probs if seen is not None else self.action_probs(obs).cpu()  # (B, A)
+        if greedy:
+            actions = [int(probs[b].argmax()) for b in range(len(probs))]
+        else:
+            actions = [int(torch.multinomial(probs[b], 1, generator=g))
+                       for b, g in enumerate(generators)]
+        return Choice(actions, probs, seen)
+
+    @torch.no_grad()
+    def value(self, obs: Obs) -> torch.Tensor:
+        """(B,) the value estimates V(s) alone."""
+        return self.policy(obs)[1]
 
     def evaluate_actions(
         self, obs: Obs, actions: torch.Tensor
@@ -103,9 +173,11 @@ class Agent(nn.Module):
         return logprob, entropy, values
 
     def evaluate_full(
-        self, obs: Obs, actions: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """:meth:`evaluate_actions` plus the log-probabilities of every action, (B, A)."""
+        self, obs: Obs, actions: torch.Tensor, samples: Sequence[Any] | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """:meth:`evaluate_actions` plus the log-probabilities of every action, (B, A).
+        ``samples``: what a generating policy wrote at rollout time (:class:`Decision`),
+        whose log-probabilities it returns; the other policies ignore it."""
         logits, values = self.policy(obs)
         dist = Categorical(logits=logits.float())
         actions = actions.to(logits.device)

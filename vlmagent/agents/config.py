@@ -10,6 +10,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from vlmagent.answers import DEFAULT_INSTRUCTION
 from vlmagent.errors import VlmAgentError
 from vlmagent.prompts import DEFAULT_ACTION_TEMPLATE, DEFAULT_STATE_TEMPLATE
 from vlmagent.settings import cli
@@ -18,6 +19,8 @@ from vlmagent.settings import cli
 PAPER_MODEL = "HuggingFaceM4/idefics-9b-instruct"
 #: The default: the bundled, pretrained ``vlmagent-tiny`` (runs on a laptop CPU).
 DEFAULT_MODEL = "tiny"
+#: The VLM agent's policies: scoring every action (Eq. 1) or writing the action.
+POLICIES = ("score", "generate")
 
 
 @dataclass
@@ -66,6 +69,29 @@ class VLMConfig:
     detach_value: bool = False
     """Train the value head on a detached hidden state, so the value loss does not move
     the LoRA adapters (only the policy loss does)."""
+    policy: str = "score"
+    """``score``: the softmax over each action's log-likelihood (Eq. 1, the paper's);
+    ``generate``: the model writes ``<think>...</think><answer>ACTION</answer>`` and the
+    action is read from the answer (:mod:`vlmagent.generation`)."""
+    temperature: float = 1.0
+    """``--policy generate``: the sampling temperature (the policy PPO trains is the
+    tempered one)."""
+    top_p: float = 1.0
+    """``--policy generate``: nucleus sampling, the smallest set of most likely tokens
+    whose probability reaches top-p (1: every token)."""
+    max_new_tokens: int = 64
+    """``--policy generate``: the most tokens written per step (an output cut off
+    before ``</answer>`` is an invalid step)."""
+    reasoning_weight: float = 1.0
+    """``--policy generate``: the weight of the reasoning tokens (those before
+    ``<answer>``) in a written sequence's log-probability (RL4VLM's lambda; 1: every
+    token counts alike, 0: only the answer's tokens)."""
+    fallback_action: str = ""
+    """``--policy generate``: the action the env takes on an invalid step (no valid
+    answer); empty: the env's first action."""
+    instruction: str = DEFAULT_INSTRUCTION
+    """``--policy generate``: the instruction after the state prompt; ``{actions}`` is
+    replaced by the env's action names."""
 
     def __post_init__(self) -> None:
         if not math.isfinite(float(self.lora_alpha)) or self.lora_alpha <= 0:
@@ -74,6 +100,21 @@ class VLMConfig:
             raise VlmAgentError(f"lora_dropout must be in [0, 1), not {self.lora_dropout}")
         if int(self.lora_layers) < 0:
             raise VlmAgentError(f"lora_layers must not be negative, not {self.lora_layers}")
+        if self.policy not in POLICIES:
+            raise VlmAgentError(f"unknown policy {self.policy!r}; choose {', '.join(POLICIES)}")
+        if not math.isfinite(float(self.temperature)) or self.temperature <= 0:
+            raise VlmAgentError(f"temperature must be a positive number, not {self.temperature}"
+                                " (--greedy takes the most likely tokens)")
+        if not 0 < float(self.top_p) <= 1:
+            raise VlmAgentError(f"top_p must be in (0, 1], not {self.top_p}")
+        if int(self.max_new_tokens) < 1:
+            raise VlmAgentError(f"max_new_tokens must be at least 1, not {self.max_new_tokens}")
+        if not math.isfinite(float(self.reasoning_weight)) or self.reasoning_weight < 0:
+            raise VlmAgentError("reasoning_weight must be a number >= 0, not "
+                                f"{self.reasoning_weight}")
+        if "{actions}" not in self.instruction:
+            raise VlmAgentError("the instruction must contain an {actions} field: "
+                                f"{self.instruction!r}")
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> VLMConfig:

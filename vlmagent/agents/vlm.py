@@ -95,6 +95,9 @@ class VLMAgent(Agent):
         super().__init__(action_names)
         if not self.action_names:
             raise VlmAgentError("a VLM agent needs at least one action")
+        if (cfg.policy == "generate") != self.generates:
+            raise VlmAgentError(f"policy {cfg.policy!r} is not {type(self).__name__}'s; build "
+                                "the agent with vlmagent.agents.make_agent")
         self.cfg = cfg
         self.family = loaded.family
         self.source = loaded.source
