@@ -28,6 +28,7 @@ with the same :func:`warp`; a test checks they equal the sampler's in fp32.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -43,11 +44,17 @@ from vlmagent.answers import ANSWER_CLOSE, ANSWER_OPEN, ParsedAnswer
 LOGPROB_FLOOR = -1e4
 
 
-def warp(logits: torch.Tensor, temperature: float = 1.0, top_p: float = 1.0) -> torch.Tensor:
-    """Next-token log-probabilities (N, V) from logits (N, V): divided by ``temperature``,
-    then only the smallest set of most likely tokens whose probability reaches ``top_p``
-    kept (the others -inf), renormalised. The sampler and teacher forcing both use it."""
-    logp = (logits.float() / temperature).log_softmax(-1)
+def warp(logits: torch.Tensor, temperature: float = 1.0, top_p: float = 1.0,
+         banned: Sequence[int] = ()) -> torch.Tensor:
+    """Next-token log-probabilities (N, V) from logits (N, V): the ``banned`` tokens (image
+    placeholders, :func:`banned_token_ids`) removed, divided by ``temperature``, then only
+    the smallest set of most likely tokens whose probability reaches ``top_p`` kept (the
+    others -inf), renormalised. The sampler and teacher forcing both use it."""
+    logits = logits.float()
+    if banned:
+        logits = logits.index_fill(-1, torch.tensor(list(banned), device=logits.device),
+                                   float("-inf"))
+    logp = (logits / temperature).log_softmax(-1)
     if top_p >= 1.0:
         return logp
     sorted_lp, order = logp.sort(-1, descending=True)
@@ -88,13 +95,14 @@ class TokenSampler:
     choice that token. Keeps each step's tokens and their log-probabilities."""
 
     def __init__(self, generators: Sequence[torch.Generator] | None, temperature: float,
-                 top_p: float, greedy: bool) -> None:
+                 top_p: float, greedy: bool, banned: Sequence[int] = ()) -> None:
         self.generators = generators
         self.temperature, self.top_p, self.greedy = temperature, top_p, greedy
+        self.banned = list(banned)
         self.logprobs: list[torch.Tensor] = []  # per step (B,)
 
     def __call__(self, input_ids: torch.Tensor, scores: torch.Tensor) -> torch.Tensor:
-        logp = warp(scores, self.temperature, self.top_p)  # (B, V)
+        logp = warp(scores, self.temperature, self.top_p, self.banned)  # (B, V)
         if self.greedy:
             tokens = logp.argmax(-1)
         else:
@@ -144,6 +152,25 @@ def stop_token_ids(hf_model: Any, tokenizer: Any) -> set[int]:
         if marker in vocab:
             ids.add(int(vocab[marker]))
     return ids
+
+
+def banned_token_ids(hf_model: Any, tokenizer: Any, image_text: str) -> list[int]:
+    """The tokens a written output may not hold: the image (and video) placeholders and
+    the markers around them. Written, they would make the teacher-forced sequence hold
+    more image tokens than the image has features (a model's forward then fails)."""
+    ids: set[int] = set()
+    cfg = hf_model.config
+    for key in ("image_token_id", "image_token_index", "video_token_id", "boi_token_index",
+                "eoi_token_index", "vision_start_token_id", "vision_end_token_id"):
+        value = getattr(cfg, key, None)
+        if isinstance(value, int) and value >= 0:
+            ids.add(value)
+    vocab = tokenizer.get_vocab()
+    for marker in re.findall(r"<[^<>]+>", image_text) + ["<image>"]:
+        if marker in vocab:
+            ids.add(int(vocab[marker]))
+    size = hf_model.get_output_embeddings().weight.shape[0]
+    return sorted(i for i in ids if i < size)
 
 
 @contextmanager

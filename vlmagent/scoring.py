@@ -831,7 +831,7 @@ class ActionScorer:
         rope_pos = pos
         if self.family.mrope and enc.image_inputs is not None:
             rope_pos = self._mrope_positions(ids, pos, segment, plen, enc.image_inputs)
-        targets = torch.tensor([tgt_b, tgt_src, tgt_p, tgt_row])  # (4, N)
+        targets = torch.tensor([tgt_b, tgt_src, tgt_p, tgt_row], dtype=torch.long)  # (4, N)
         return _Packed(rows, plen, ids, pos, segment, rope_pos, targets,
                        enc.image_inputs is not None)
 

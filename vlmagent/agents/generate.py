@@ -36,6 +36,7 @@ from vlmagent.generation import (
     Generated,
     StopAtEnd,
     TokenSampler,
+    banned_token_ids,
     blank_generation_config,
     reasoning_length,
     stop_token_ids,
@@ -60,6 +61,9 @@ class GeneratingVLMAgent(VLMAgent):
         #: The env action of an invalid step.
         self.fallback = names.index(fallback) if fallback else 0
         self.stop_ids = stop_token_ids(self.scorer.hf_model, self.scorer.tokenizer)
+        #: Tokens the policy may not write (:func:`vlmagent.generation.banned_token_ids`).
+        self.banned = banned_token_ids(self.scorer.hf_model, self.scorer.tokenizer,
+                                       self.family.image_text)
 
     @property
     def score_name(self) -> None:  # type: ignore[override]
@@ -120,7 +124,7 @@ class GeneratingVLMAgent(VLMAgent):
         inputs = self._generate_inputs(enc)
         b_count, width = inputs["input_ids"].shape
         cfg, tok = self.cfg, self.scorer.tokenizer
-        sampler = TokenSampler(generators, cfg.temperature, cfg.top_p, greedy)
+        sampler = TokenSampler(generators, cfg.temperature, cfg.top_p, greedy, self.banned)
         stop = StopAtEnd(tok, self.stop_ids, width, b_count)
         hf = self.scorer.hf_model
         pad = self.scorer._pad_id()
@@ -164,7 +168,7 @@ class GeneratingVLMAgent(VLMAgent):
         full = self.scorer.with_continuations(enc, [s.tokens for s in samples])
         cfg = self.cfg
         lp, ent, out = self.scorer.continuation_logprobs(
-            full, lambda logits: warp(logits, cfg.temperature, cfg.top_p))
+            full, lambda logits: warp(logits, cfg.temperature, cfg.top_p, self.banned))
         lp = lp.clamp(min=LOGPROB_FLOOR)
         weights = torch.cat([token_weights(s.reasoning_tokens, len(s.tokens),
                                            cfg.reasoning_weight) for s in samples])

@@ -69,10 +69,17 @@ class RolloutSettings(_Checked):
     """Steps per env in one rollout; a rollout has ``num_envs * num_steps`` samples."""
     seed: int = field(default=1, metadata=cli("--seed", "-s"))
     """Seed of torch/numpy/random and of the env resets (``seed + i`` for env i)."""
+    invalid_penalty: float = 0.0
+    """``--policy generate``: subtracted from the reward of an invalid step (an output
+    with no valid action; the env took the fallback action). Training only: returns
+    and evaluations report the env's own reward."""
 
     def _check(self) -> None:
         self._at_least_one("total_steps", "num_envs", "num_steps")
         self._not_negative("seed")
+        if not float(self.invalid_penalty) >= 0 or self.invalid_penalty == float("inf"):
+            raise VlmAgentError("invalid_penalty must be a finite number >= 0, not "
+                                f"{self.invalid_penalty}")
 
     @property
     def batch_size(self) -> int:

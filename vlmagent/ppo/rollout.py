@@ -241,6 +241,27 @@ class Rollout:
     env's episode (episodes of a group start from the same seed); None for a rollout."""
     step_keys: torch.Tensor | None = None
     """(T, N) int64 hash of the env's state before each step (GiGPO's step groups)."""
+    samples: list[list[Any]] | None = None
+    """T lists of N: what a generating policy wrote at each step
+    (:class:`vlmagent.generation.Generated`; None in padding); None for other policies."""
+    invalid: torch.Tensor | None = None
+    """(T, N) True where a generating policy gave no valid action (the fallback was
+    taken; the reward holds ``--invalid-penalty``); None for other policies."""
+
+    @property
+    def invalid_share(self) -> float | None:
+        """Invalid steps among the real ones (None: not a generating policy)."""
+        if self.invalid is None:
+            return None
+        real = int(self.valid.sum())
+        return float((self.invalid & self.valid).sum()) / real if real else 0.0
+
+    def flat_samples(self, indices: np.ndarray) -> list[Any] | None:
+        """The written outputs of flat sample ``indices`` (None without them)."""
+        if self.samples is None:
+            return None
+        n = self.num_envs
+        return [self.samples[i // n][i % n] for i in indices.tolist()]
 
     @property
     def steps_taken(self) -> int:
@@ -316,25 +337,29 @@ def _state_hash(key: bytes) -> int:
     return int.from_bytes(hashlib.blake2b(key, digest_size=8).digest(), "little", signed=True)
 
 
-def collect_episodes(agent: Agent, runner: EpisodeRunner, state_keys: bool = False) -> Rollout:
+def collect_episodes(agent: Agent, runner: EpisodeRunner, state_keys: bool = False,
+                     invalid_penalty: float = 0.0) -> Rollout:
     """One complete episode per env (:class:`EpisodeRunner`), laid out as a (T, N) rollout
     with T the longest episode: env n's episode in column n, ``valid`` False after it ends
     (an env that finished is not stepped or scored any more). ``state_keys``: also record
-    each step's state hash (``step_keys``)."""
+    each step's state hash (``step_keys``). A generating policy's invalid steps get
+    ``invalid_penalty`` off their reward (the episode's return stays the env's)."""
     from vlmagent.episodes import play_episodes
 
     seeds = runner.next_seeds()
 
     def decide(batch: dict[str, Any], running: list[int]) -> tuple[Any, list[Any]]:
-        action, logprob, value, all_lp = agent.act_full(batch)
-        all_lp = all_lp.float().cpu()
-        return action.cpu().tolist(), [(float(logprob[i]), float(value[i]), all_lp[i])
-                                       for i in range(len(running))]
+        d = agent.decide(batch)
+        all_lp = None if d.all_logprobs is None else d.all_logprobs.float().cpu()
+        return d.actions.cpu().tolist(), [
+            (float(d.logprobs[i]), float(d.values[i]), None if all_lp is None else all_lp[i],
+             None if d.samples is None else d.samples[i]) for i in range(len(running))]
 
     key = (lambda env: env.get_wrapper_attr("state_key")()) if state_keys else None
     played = play_episodes(runner.envs, seeds, decide, label=key)
     n, t_max = runner.num_envs, max(ep.length for ep in played)
-    num_actions = played[0].steps[0].info[2].numel()
+    writes = played[0].steps[0].info[3] is not None
+    num_actions = 0 if writes else played[0].steps[0].info[2].numel()
     actions = torch.zeros(t_max, n, dtype=torch.long)
     logprobs, values, rewards = (torch.zeros(t_max, n) for _ in range(3))
     terminated = torch.zeros(t_max, n, dtype=torch.bool)
@@ -345,14 +370,21 @@ def collect_episodes(agent: Agent, runner: EpisodeRunner, state_keys: bool = Fal
     first = played[0].steps[0].obs
     images = np.zeros((t_max, n, *np.asarray(first["image"]).shape), dtype=np.uint8)
     texts = [[""] * n for _ in range(t_max)]
+    samples: list[list[Any]] = [[None] * n for _ in range(t_max)]
+    invalid = torch.zeros(t_max, n, dtype=torch.bool)
     for col, ep in enumerate(played):
         for t, st in enumerate(ep.steps):
-            lp, v, all_lp = st.info
+            lp, v, all_lp, sample = st.info
             actions[t, col], logprobs[t, col], values[t, col] = st.action, lp, v
             rewards[t, col] = st.reward
+            if sample is not None and not sample.valid:
+                invalid[t, col] = True
+                rewards[t, col] -= invalid_penalty
             terminated[t, col], truncated[t, col] = st.terminated, st.truncated
             valid[t, col] = True
-            all_logprobs[t, col] = all_lp
+            if all_lp is not None:
+                all_logprobs[t, col] = all_lp
+            samples[t][col] = sample
             images[t, col] = st.obs["image"]
             texts[t][col] = st.obs["text"]
             if st.label is not None:
@@ -363,13 +395,17 @@ def collect_episodes(agent: Agent, runner: EpisodeRunner, state_keys: bool = Fal
         values=values, rewards=rewards, terminated=terminated, truncated=truncated,
         valid=valid, next_value=torch.zeros(n),
         episodes=[Episode(ep.ret, ep.length) for ep in played],
-        action_log_probs=all_logprobs, groups=groups,
+        action_log_probs=None if writes else all_logprobs, groups=groups,
         step_keys=keys if state_keys else None,
+        samples=samples if writes else None, invalid=invalid if writes else None,
     )
 
 
-def collect_rollout(agent: Agent, runner: EnvRunner, num_steps: int) -> Rollout:
-    """Run ``num_steps`` steps of every env with ``agent.act`` (sampling)."""
+def collect_rollout(agent: Agent, runner: EnvRunner, num_steps: int,
+                    invalid_penalty: float = 0.0) -> Rollout:
+    """Run ``num_steps`` steps of every env with ``agent.decide`` (sampling). A generating
+    policy's invalid steps get ``invalid_penalty`` off their reward (the episodes'
+    returns stay the env's)."""
     n = runner.num_envs
     first_done = torch.as_tensor(runner.next_done.copy())
     obs_steps: list[Obs] = []
@@ -381,22 +417,28 @@ def collect_rollout(agent: Agent, runner: EnvRunner, num_steps: int) -> Rollout:
     truncated = torch.zeros(num_steps, n, dtype=torch.bool)
     episodes: list[Episode] = []
     all_logprobs: list[torch.Tensor] = []
+    samples: list[list[Any]] = []
+    invalid = torch.zeros(num_steps, n, dtype=torch.bool)
     for step in range(num_steps):
         threads.adapt()
         obs = runner.next_obs
         obs_steps.append(obs)
-        action, logprob, value, action_logprobs = agent.act_full(obs)
-        all_logprobs.append(action_logprobs.float().cpu())
-        actions[step] = action.cpu()
-        logprobs[step] = logprob.float().cpu()
-        values[step] = value.float().cpu()
-        reward, term, trunc, finished = runner.step(action.cpu().numpy())
+        d = agent.decide(obs)
+        if d.all_logprobs is not None:
+            all_logprobs.append(d.all_logprobs.float().cpu())
+        if d.samples is not None:
+            samples.append(list(d.samples))
+            invalid[step] = d.invalid
+        actions[step] = d.actions.cpu()
+        logprobs[step] = d.logprobs.float().cpu()
+        values[step] = d.values.float().cpu()
+        reward, term, trunc, finished = runner.step(d.actions.cpu().numpy())
         rewards[step] = torch.as_tensor(reward, dtype=torch.float32)
+        rewards[step] -= invalid_penalty * invalid[step].float()
         terminated[step] = torch.as_tensor(term)
         truncated[step] = torch.as_tensor(trunc)
         episodes.extend(finished)
-    with torch.no_grad():
-        _, next_value = agent.policy(runner.next_obs)
+    next_value = agent.value(runner.next_obs)
     stacked: dict[str, Any] = {}
     for key in obs_steps[0]:
         first = obs_steps[0][key]
@@ -415,5 +457,7 @@ def collect_rollout(agent: Agent, runner: EnvRunner, num_steps: int) -> Rollout:
         valid=valid_mask(terminated, truncated, first_done),
         next_value=next_value.float().cpu(),
         episodes=episodes,
-        action_log_probs=torch.stack(all_logprobs),  # (T, N, A)
+        action_log_probs=torch.stack(all_logprobs) if all_logprobs else None,  # (T, N, A)
+        samples=samples or None,
+        invalid=invalid if samples else None,
     )

@@ -41,6 +41,7 @@ TB_TAGS = {
     "explained_variance": "losses/explained_variance",
     "kl": "losses/kl",
     "grad_norm": "losses/grad_norm",
+    "invalid_share": "charts/invalid_share",
 }
 
 

@@ -74,7 +74,7 @@ from vlmagent.evaluate import success_rate
 from vlmagent.fileio import json_safe
 from vlmagent.ppo.advantages import Advantages
 from vlmagent.ppo.config import PPOConfig
-from vlmagent.ppo.distributed import broadcast_object, make_accelerator
+from vlmagent.ppo.distributed import all_reduce_sum, broadcast_object, make_accelerator
 from vlmagent.ppo.rollout import EnvRunner, EpisodeRunner, collect_episodes, collect_rollout
 from vlmagent.ppo.run import Run, open_run
 from vlmagent.ppo.runio import RunLock, StopSignals
@@ -160,11 +160,15 @@ def ppo_iteration(
     and diagnostics, and the env steps this process took.
     """
     if config.estimator.episodes:
-        rollout = collect_episodes(agent, runner, state_keys=config.advantage == "gigpo")
+        rollout = collect_episodes(agent, runner, state_keys=config.advantage == "gigpo",
+                                   invalid_penalty=config.invalid_penalty)
     else:
-        rollout = collect_rollout(agent, runner, config.num_steps)
+        rollout = collect_rollout(agent, runner, config.num_steps, config.invalid_penalty)
     adv = rollout_advantages(rollout, config)
     losses = ppo_update(agent, optimizer, params, rollout, adv, config, perm_rng, world)
+    if rollout.invalid_share is not None:  # a generating policy; the mean over processes
+        share = all_reduce_sum(torch.tensor([rollout.invalid_share]), world)
+        losses["invalid_share"] = float(share[0]) / world
     return [(e.ret, e.length) for e in rollout.episodes], losses, rollout.steps_taken
 
 
@@ -375,6 +379,9 @@ def _train(agent: Agent, env_name: str, config: PPOConfig, run_dir: RunDir, *,
     """Open the run under its lock and train it; the torch thread count follows the
     machine's load meanwhile (:func:`vlmagent.threads.adaptive`). ``fresh``: a new run,
     whose folder must not hold one."""
+    if agent.generates and (config.kl_coef or config.max_kl is not None):
+        raise VlmAgentError("--kl-coef and --max-kl need every action's probability, which "
+                            "a generating policy (--policy generate) does not have")
     acc = make_accelerator(accelerator)
     with _locked(run_dir, acc, fresh), threads.adaptive():
         run = open_run(agent, env_name, config, run_dir, env_options=env_options,

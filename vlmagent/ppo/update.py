@@ -132,8 +132,8 @@ def minibatch_loss(agent: Agent, batch: UpdateBatch, mb: np.ndarray, config: PPO
     if not len(mb):
         return None, kl
     newlogprob, entropy, newvalue, new_all = agent.evaluate_full(
-        batch.rollout.flat_obs(mb), batch.actions[mb])
-    if batch.old_all is not None:
+        batch.rollout.flat_obs(mb), batch.actions[mb], batch.rollout.flat_samples(mb))
+    if batch.old_all is not None and new_all is not None:
         kl = exact_kl(batch.old_all[mb], new_all)
     advantages = batch.advantages[mb]
     if batch.norm_per_minibatch:
@@ -257,6 +257,8 @@ def _update_stats(sums: _Sums, batch: UpdateBatch, adv: Advantages, config: PPOC
     stats["explained_variance"] = float(ev_sum[0] / ev_sum[1]) if ev_sum[1] else float("nan")
     stats["grad_norm"] = float(np.mean(sums.grad_norms)) if sums.grad_norms else float("nan")
     stats["skipped"] = int(skipped)
+    if batch.old_all is None:  # no per-action distribution (a generating policy)
+        stats["kl"] = float("nan")
     for key, value in adv.metrics.items():  # means over processes
         stats[key] = float(all_reduce_sum(torch.tensor([value]), world)[0]) / world
     return stats
