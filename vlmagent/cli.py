@@ -152,15 +152,20 @@ def print_stats(console: Any, row: dict[str, Any], title: str) -> None:
     from rich.table import Table
 
     table = Table(title=title, title_justify="left")
-    for col in ("episodes", "mean return", "success rate", "mean length", "95% CI"):
-        table.add_column(col, justify="right")
-    table.add_row(
+    columns = ["episodes", "mean return", "success rate", "mean length", "95% CI"]
+    cells = [
         str(row["episodes"]),
         f"{row['mean_return']:.3f} ± {row['std_return']:.3f}",
         f"{row['success_rate']:.0%}",
         f"{row['mean_length']:.1f}",
         f"[{row['ci95_low']:.3f}, {row['ci95_high']:.3f}]",
-    )
+    ]
+    if row.get("invalid_share") is not None:  # a generating policy
+        columns.append("invalid steps")
+        cells.append(f"{row['invalid_share']:.0%}")
+    for col in columns:
+        table.add_column(col, justify="right")
+    table.add_row(*cells)
     console.print(table)
 
 

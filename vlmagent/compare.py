@@ -81,6 +81,7 @@ class Curve:
     steps: np.ndarray  # (n,) env steps, increasing
     returns: np.ndarray  # (n,) mean episodic return at each step
     success: np.ndarray  # (n,) success rate at each step (NaN where not logged)
+    invalid: np.ndarray | None = None  # (n,) a generating policy's invalid share (else NaN)
 
 
 @dataclass(frozen=True)
@@ -114,6 +115,8 @@ class Group:
     steps: np.ndarray | None = None  # (G,) common step grid; None for a level
     mean: np.ndarray | None = None  # (G,) mean over seeds of the smoothed curves
     std: np.ndarray | None = None  # (G,) std over seeds
+    #: A generating policy's share of invalid steps (final window / results), else None.
+    invalid_share: float | None = None
 
     @property
     def is_curve(self) -> bool:
@@ -162,7 +165,7 @@ def _curve(path: Path) -> Curve:
     records = _read_jsonl(path)
     if not records:
         raise VlmAgentError(f"{path} is empty")
-    steps, returns, success = [], [], []
+    steps, returns, success, invalid = [], [], [], []
     for lineno, record in enumerate(records, start=1):
         step = _number(record.get("global_step"))
         if math.isnan(step):
@@ -173,6 +176,7 @@ def _curve(path: Path) -> Curve:
         steps.append(step)
         returns.append(ret)
         success.append(_number(record.get("success_rate")))
+        invalid.append(_number(record.get("invalid_share")))
     if not steps:
         raise VlmAgentError(f"{path} logs no finished episode (every mean_return is null)")
     order = np.argsort(np.asarray(steps), kind="stable")  # resumed runs may log out of order
@@ -180,6 +184,7 @@ def _curve(path: Path) -> Curve:
         steps=np.asarray(steps, dtype=np.float64)[order],
         returns=np.asarray(returns, dtype=np.float64)[order],
         success=np.asarray(success, dtype=np.float64)[order],
+        invalid=np.asarray(invalid, dtype=np.float64)[order],
     )
 
 
@@ -187,11 +192,18 @@ def _seed(value: Any) -> int | None:
     return value if isinstance(value, int) and not isinstance(value, bool) else None
 
 
-def _train_label(agent: Any) -> str:
+def _agent_name(kind: str, policy: Any) -> str:
+    """``VLM``, or ``VLM-gen`` for the generating policy (``--policy generate``)."""
+    return kind.upper() + ("-gen" if policy == "generate" else "")
+
+
+def _train_label(agent: Any, policy: Any = None) -> str:
     kind = agent.get("kind") if isinstance(agent, dict) else agent
     if not isinstance(kind, str) or not kind:
         return "unknown-PPO"
-    return f"{kind.upper()}-PPO"
+    if isinstance(agent, dict) and policy is None:
+        policy = (agent.get("config") or {}).get("policy")
+    return f"{_agent_name(kind, policy)}-PPO"
 
 
 def _result_label(result: dict[str, Any]) -> str:
@@ -200,8 +212,8 @@ def _result_label(result: dict[str, Any]) -> str:
         return "Random"
     kind = result.get("kind") or ("eval" if result.get("checkpoint") else "zeroshot")
     if kind == "eval":
-        return f"{_train_label(agent)} (eval)"
-    return f"{agent.upper()} zero-shot"
+        return f"{_train_label(agent, result.get('policy'))} (eval)"
+    return f"{_agent_name(agent, result.get('policy'))} zero-shot"
 
 
 def _is_train_config(path: Path) -> bool:
@@ -371,6 +383,8 @@ def _curve_group(env: str, label: str, runs: list[Run], source: str, smooth: int
     finals = np.array([c.returns[-final_window:].mean() for c in curves])  # (S,)
     successes = np.array([_nanmean(c.success[-final_window:]) for c in curves])  # (S,)
     success = _nanmean(successes)
+    invalid = _nanmean(np.array([_nanmean(c.invalid[-final_window:]) if c.invalid is not None
+                                 else math.nan for c in curves]))
     return Group(
         env=env,
         label=label,
@@ -381,6 +395,7 @@ def _curve_group(env: str, label: str, runs: list[Run], source: str, smooth: int
         steps=grid,
         mean=per_seed.mean(axis=0),
         std=per_seed.std(axis=0),
+        invalid_share=None if math.isnan(invalid) else invalid,
     )
 
 
@@ -397,6 +412,7 @@ def _level_group(env: str, label: str, runs: list[Run]) -> Group:
         if math.isnan(std):
             std = 0.0
     success = _nanmean(np.array([_number(r.get("success_rate")) for r in results]))
+    invalid = _nanmean(np.array([_number(r.get("invalid_share")) for r in results]))
     return Group(
         env=env,
         label=label,
@@ -404,6 +420,7 @@ def _level_group(env: str, label: str, runs: list[Run]) -> Group:
         final_mean=float(means.mean()),
         final_std=std,
         success_rate=None if math.isnan(success) else success,
+        invalid_share=None if math.isnan(invalid) else invalid,
     )
 
 
@@ -588,8 +605,9 @@ def _first_step_at(group: Group, threshold: float) -> int | None:
 def summary_table(groups: Sequence[Group]) -> list[dict[str, Any]]:
     """One row per (env, label), in plotting order; every value is JSON-able (None, not NaN).
 
-    Keys: env, label, final_mean, final_std, success_rate, steps_to_50, steps_to_90, seeds
-    (number of runs), last_step (end of the common step grid; None for a level).
+    Keys: env, label, final_mean, final_std, success_rate, invalid_share (a generating
+    policy's share of invalid steps, else None), steps_to_50, steps_to_90, seeds (number of
+    runs), last_step (end of the common step grid; None for a level).
     """
     best: dict[str, float] = {}
     for group in groups:
@@ -606,6 +624,7 @@ def summary_table(groups: Sequence[Group]) -> list[dict[str, Any]]:
             "final_mean": group.final_mean,
             "final_std": group.final_std,
             "success_rate": group.success_rate,
+            "invalid_share": group.invalid_share,
             "steps_to_50": reach[50],
             "steps_to_90": reach[90],
             "seeds": len(group.runs),
@@ -615,7 +634,8 @@ def summary_table(groups: Sequence[Group]) -> list[dict[str, Any]]:
 
 
 #: Columns of one env's summary table (:func:`render_tables`, the HTML report).
-SUMMARY_COLUMNS = ("Agent", "Final return", "Success", "Steps to 50%", "Steps to 90%", "Seeds")
+SUMMARY_COLUMNS = ("Agent", "Final return", "Success", "Steps to 50%", "Steps to 90%", "Seeds",
+                   "Invalid steps")
 
 
 def summary_cells(row: dict[str, Any]) -> list[str]:
@@ -632,6 +652,7 @@ def summary_cells(row: dict[str, Any]) -> list[str]:
         steps(row["steps_to_50"]),
         steps(row["steps_to_90"]),
         str(row["seeds"]),
+        "-" if row.get("invalid_share") is None else f"{row['invalid_share']:.0%}",
     ]
 
 

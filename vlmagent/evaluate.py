@@ -49,8 +49,8 @@ class StepRecord:
     image: np.ndarray
     #: The observation's description.
     text: str
-    #: (A,) action probabilities.
-    probs: np.ndarray
+    #: (A,) action probabilities; None for a policy that writes its action.
+    probs: np.ndarray | None
     action: int
     reward: float
     terminated: bool
@@ -63,6 +63,11 @@ class StepRecord:
     model_prompts: list[str] | None = None
     #: The image as the model received it (after its own resizing), or None.
     model_image: np.ndarray | None = None
+    #: A generating policy's written output (None for the other policies) ...
+    generated: str | None = None
+    #: ... and what was read from it: why it is (not) a valid action
+    #: (:data:`vlmagent.answers.REASONS`); an invalid step took the fallback action.
+    answer: str | None = None
 
 
 @dataclass
@@ -95,6 +100,9 @@ class EpisodeStats:
     returns: list[float]
     lengths: list[int]
     seeds: list[int] = field(default_factory=list)
+    #: Per episode, the steps a generating policy gave no valid action on (the fallback
+    #: was taken); None for the other policies.
+    invalid: list[int] | None = None
     #: The recorded episodes (``evaluate(record=N)``), in seed order; not serialized.
     records: list[EpisodeRecord] = field(default_factory=list, repr=False, compare=False)
 
@@ -120,6 +128,14 @@ class EpisodeStats:
         return float(np.mean(self.lengths)) if self.lengths else float("nan")
 
     @property
+    def invalid_share(self) -> float | None:
+        """Invalid steps among all steps (None: not a generating policy)."""
+        if self.invalid is None:
+            return None
+        steps = sum(self.lengths)
+        return sum(self.invalid) / steps if steps else 0.0
+
+    @property
     def ci95(self) -> tuple[float, float]:
         """Normal-approximation 95% confidence interval of the mean return."""
         n = self.episodes
@@ -141,11 +157,16 @@ class EpisodeStats:
             "returns": [float(r) for r in self.returns],
             "lengths": [int(n) for n in self.lengths],
             "seeds": [int(s) for s in self.seeds],
+            **({} if self.invalid is None else {
+                "invalid_share": self.invalid_share,
+                "invalid": [int(n) for n in self.invalid]}),
         }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> EpisodeStats:
-        return cls(list(d["returns"]), list(d["lengths"]), list(d.get("seeds", [])))
+        invalid = d.get("invalid")
+        return cls(list(d["returns"]), list(d["lengths"]), list(d.get("seeds", [])),
+                   None if invalid is None else [int(n) for n in invalid])
 
 
 def evaluate(
@@ -192,18 +213,15 @@ def _evaluate(agent: Any, env_name: str, *, episodes: int, seed: int, greedy: bo
     # does not depend on batching, and two agents share their random numbers.
     rngs: dict[int, torch.Generator] = {}
 
+    invalid = [0] * len(seeds) if getattr(agent, "generates", False) else None
+
     def decide(batch: dict[str, Any], running: list[int]) -> tuple[list[int], list[Any]]:
-        recording = any(i < record for i in running)
-        seen = agent.inspect(batch) if recording else None
-        probs = seen.probs if seen is not None else agent.action_probs(batch).cpu()  # (B, A)
-        actions = []
-        for row, i in enumerate(running):
-            if greedy:
-                actions.append(int(probs[row].argmax()))
-                continue
-            rng = rngs.setdefault(i, torch.Generator().manual_seed(seeds[i]))
-            actions.append(int(torch.multinomial(probs[row], 1, generator=rng)))
-        return actions, [(seen, row) for row in range(len(running))]
+        gens = [rngs.setdefault(i, torch.Generator().manual_seed(seeds[i])) for i in running]
+        choice = agent.choose(batch, gens, greedy, inspect=any(i < record for i in running))
+        if invalid is not None:
+            for i, sample in zip(running, choice.samples, strict=True):
+                invalid[i] += int(not sample.valid)
+        return choice.actions, [(choice, row) for row in range(len(running))]
 
     finished = [0]
 
@@ -223,18 +241,20 @@ def _evaluate(agent: Any, env_name: str, *, episodes: int, seed: int, greedy: bo
                              ep.final_obs["image"], ep.final_obs["text"])
                for ep in played if ep.index < record]
     return EpisodeStats([ep.ret for ep in played], [ep.length for ep in played], seeds,
-                        records)
+                        invalid, records)
 
 
 def _step_record(step: Any) -> StepRecord:
-    """A played step whose info is ``(inspection, row)`` (:class:`~vlmagent.agents.base.
-    Inspection` of the batch it was in) as a :class:`StepRecord`."""
-    seen, row = step.info
+    """A played step whose info is ``(choice, row)`` (the :class:`~vlmagent.agents.base.
+    Choice` of the batch it was in, with its inspection) as a :class:`StepRecord`."""
+    choice, row = step.info
+    seen = choice.inspection
+    sample = None if choice.samples is None else choice.samples[row]
     obs = step.obs
     return StepRecord(
         image=np.asarray(obs["image"]),
         text=str(obs["text"]),
-        probs=seen.probs[row].double().numpy(),
+        probs=None if seen.probs is None else seen.probs[row].double().numpy(),
         action=int(step.action),
         reward=float(step.reward),
         terminated=bool(step.terminated),
@@ -244,5 +264,7 @@ def _step_record(step: Any) -> StepRecord:
         state_prompt=seen.state_prompts[row],
         model_prompts=seen.model_prompts[row],
         model_image=seen.model_images[row],
+        generated=None if sample is None else sample.text,
+        answer=None if sample is None else sample.parsed.reason,
     )
 

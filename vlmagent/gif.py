@@ -60,8 +60,11 @@ def record_gif(
     names = list(agent.action_names)
     frames, total = [], 0.0
     for t, step in enumerate(episode.steps):
-        frames.append(draw_frame(step.image, names, step.probs, step.action,
-                                 f"step {t}  return {total:.2f}"))
+        # A generating policy has no probabilities: its bar is the action it took.
+        probs = step.probs if step.probs is not None else np.eye(len(names))[step.action]
+        said = "" if step.answer in (None, "valid") else f"  invalid ({step.answer})"
+        frames.append(draw_frame(step.image, names, probs, step.action,
+                                 f"step {t}  return {total:.2f}{said}"))
         total += step.reward
     frames.append(
         draw_frame(

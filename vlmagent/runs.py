@@ -246,8 +246,9 @@ def evaluate_to_result(
     stats = evaluate(agent, env, episodes=episodes, seed=seed, greedy=greedy,
                      env_options=env_opts, on_episode=on_episode,
                      record=episodes if html is not None else 0)
+    policy = {"policy": agent.cfg.policy} if agent.kind == "vlm" else {}
     row = result_row(kind, env, agent.kind, agent_model(agent), seed, greedy, stats,
-                     **(extra or {}))
+                     **policy, **(extra or {}))
     if gif is not None:
         from vlmagent.gif import record_gif
 
