@@ -124,7 +124,11 @@ def _prompt_block(step: StepRecord) -> str:
         return ('<p class="no-prompt">This agent reads no text: the description is shown '
                 'for reference only.</p>')
     out = f'<h4>State prompt</h4><pre class="state-prompt">{_e(step.state_prompt)}</pre>'
-    if step.model_prompts:
+    if step.model_prompts and len(step.model_prompts) == 1:  # a generating policy's prompt
+        out += ('<details class="model-text"><summary>Model input text, exactly as '
+                'tokenized (the model writes after it)</summary>'
+                f'<pre class="shared">{_e(step.model_prompts[0])}</pre></details>')
+    elif step.model_prompts:
         shared = os.path.commonprefix(step.model_prompts)
         items = "".join(f"<li><pre>{_e(p[len(shared):])}</pre></li>"
                         for p in step.model_prompts)
@@ -133,6 +137,17 @@ def _prompt_block(step: StepRecord) -> str:
                 f'action\'s end)</summary><pre class="shared">{_e(shared)}</pre>'
                 f'<ol class="continuations">{items}</ol></details>')
     return out
+
+
+def _written(step: StepRecord, names: Sequence[str]) -> str:
+    """A generating policy's step: the text it wrote, the action read from it, and whether
+    it was valid (an invalid step took the fallback action)."""
+    valid = step.answer == "valid"
+    verdict = (f"valid: {names[step.action]}" if valid
+               else f"invalid ({step.answer}): the fallback action {names[step.action]}")
+    return (f'<pre class="generated">{_e(step.generated or "")}</pre>'
+            f'<p class="answer {"valid" if valid else "invalid"}" '
+            f'data-valid="{int(valid)}">{_e(verdict)}</p>')
 
 
 def _distribution(step: StepRecord, names: Sequence[str], score_name: str | None) -> str:
@@ -157,6 +172,12 @@ def _distribution(step: StepRecord, names: Sequence[str], score_name: str | None
             f'<tbody>{"".join(rows)}</tbody></table>')
 
 
+def _policy_block(step: StepRecord, names: Sequence[str], score_name: str | None) -> str:
+    if step.probs is None:  # a generating policy: no distribution over the actions
+        return f"<h4>Written output</h4>{_written(step, names)}"
+    return f"<h4>Action distribution</h4>{_distribution(step, names, score_name)}"
+
+
 def _step_html(episode: int, t: int, step: StepRecord, names: Sequence[str],
                score_name: str | None, so_far: float, n: int) -> str:
     value = "" if step.value is None else f' data-value="{step.value!r}"'
@@ -179,8 +200,7 @@ def _step_html(episode: int, t: int, step: StepRecord, names: Sequence[str],
         f'<div class="images">{images}</div>'
         f'<div class="texts"><h4>Description</h4><pre class="description">{_e(step.text)}</pre>'
         f"{_prompt_block(step)}</div>"
-        f'<div class="policy"><h4>Action distribution</h4>'
-        f"{_distribution(step, names, score_name)}"
+        f'<div class="policy">{_policy_block(step, names, score_name)}'
         f'<dl class="outcome">{dl}</dl></div></div></article>'
     )
 
@@ -239,6 +259,8 @@ table.dist tr.chosen td.bar span{background:#e67828}table.dist tr.chosen th{font
 dl.outcome{display:grid;grid-template-columns:auto 1fr;gap:2px 12px;margin-top:10px}
 dl.outcome dt{color:#555}dl.outcome dd{margin:0;font-variant-numeric:tabular-nums}
 .taken{color:#e67828}.no-prompt{color:#666;font-style:italic}
+pre.generated{white-space:pre-wrap;word-break:break-all}
+.answer.valid{color:#1a7f37}.answer.invalid{color:#b42318}
 """
 
 _SCRIPT = """
