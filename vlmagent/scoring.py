@@ -761,8 +761,9 @@ class ActionScorer:
         logits = head_logits(self._lm_head(), hidden[tb, tsrc]).float()  # (N, V)
         logp = warp(logits)
         lp = logp.gather(-1, packed.ids.to(dev)[tb, tp][:, None]).squeeze(-1)  # (N,)
-        entropy = -torch.where(torch.isfinite(logp), logp.exp() * logp,
-                               torch.zeros((), device=dev)).sum(-1)
+        # Tokens the warp removed (-inf) add nothing, and no NaN gradient either.
+        finite = torch.where(torch.isfinite(logp), logp, torch.zeros((), device=dev))
+        entropy = -(logp.exp() * finite).sum(-1)
         sums = torch.zeros(enc.batch_size, device=dev, dtype=lp.dtype).index_add(0, trow, lp)
         out = self._finish(sums.view(-1, 1), enc, value_h)
         out.lower = lower
