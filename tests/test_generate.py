@@ -268,3 +268,64 @@ def test_evaluation_does_not_depend_on_batching_and_greedy_is_deterministic(tiny
     first = agent.choose(obs, gens, greedy=True)
     second = agent.choose(obs, gens, greedy=True)
     assert [s.tokens for s in first.samples] == [s.tokens for s in second.samples]
+
+
+# --------------------------------------------------------------------------- the commands
+def test_the_commands_take_the_generating_policy_and_eval_keeps_it(tmp_path):
+    """zeroshot, train and eval with --policy generate on the bundled model: the results
+    carry the policy and the invalid share, the checkpoint records the policy (eval uses it
+    without being told), the table shows the invalid steps and the page the written text."""
+    from typer.testing import CliRunner
+
+    from vlmagent.cli import app
+
+    runner = CliRunner()
+    small = ["--env", "frozenlake", "--max-steps", "3", "--policy", "generate",
+             "--max-new-tokens", "4"]
+    res = runner.invoke(app, ["zeroshot", *small, "--episodes", "2", "--out",
+                              str(tmp_path / "zs")])
+    assert res.exit_code == 0, res.output
+    assert "invalid" in res.output and "100%" in res.output  # the random-ish bundled model
+    row = json.loads((tmp_path / "zs" / "result.json").read_text())
+    assert row["policy"] == "generate" and 0 <= row["invalid_share"] <= 1
+    assert len(row["invalid"]) == 2
+    res = runner.invoke(app, ["train", *small, "--total-steps", "4", "--num-envs", "2",
+                              "--num-steps", "2", "--num-minibatches", "1",
+                              "--final-eval-episodes", "0", "--invalid-penalty", "0.1",
+                              "--out", str(tmp_path / "run")])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["eval", "--checkpoint", str(tmp_path / "run"), "--episodes", "1",
+                              "--out", str(tmp_path / "ev"), "--html", str(tmp_path / "p.html")])
+    assert res.exit_code == 0, res.output
+    row = json.loads((tmp_path / "ev" / "result.json").read_text())
+    assert row["policy"] == "generate" and "invalid_share" in row
+    page = (tmp_path / "p.html").read_text()
+    assert "Written output" in page and 'class="generated"' in page
+    res = runner.invoke(app, ["zeroshot", *small, "--top-p", "0", "--episodes", "1"])
+    assert res.exit_code != 0 and "top_p" in res.output and "Traceback" not in res.output
+
+
+@pytest.mark.parametrize("processor_on_disk", [True, False])
+def test_the_dry_run_counts_the_written_tokens(tiny_model_dir, tmp_path, processor_on_disk):
+    """Each generated token is one more row token with its logits: the estimate grows with
+    --max-new-tokens (exact with the processor on disk, estimated from a config alone)."""
+    import shutil
+
+    from vlmagent.agents.config import VLMConfig
+    from vlmagent.agents.vlm import dry_run_report
+
+    model = tiny_model_dir("qwen2_5_vl")
+    if not processor_on_disk:
+        model = tmp_path / "only-config"
+        model.mkdir()
+        shutil.copy(tiny_model_dir("qwen2_5_vl") / "config.json", model / "config.json")
+    reports = {n: dry_run_report(VLMConfig(model=str(model), policy="generate",
+                                           max_new_tokens=n), 3, env=ENV, env_options=OPTIONS)
+               for n in (16, 48)}
+    score = dry_run_report(VLMConfig(model=str(model)), 3, env=ENV, env_options=OPTIONS)
+    a, b = reports[16], reports[48]
+    assert a["generated_tokens"] == 16 and a["scored_tokens"] == 16
+    assert b["row_tokens"] - a["row_tokens"] == 32
+    assert b["prefix_tokens"] == a["prefix_tokens"] > score["prefix_tokens"]  # the instruction
+    assert b["logit_bytes"] > a["logit_bytes"] and b["peak_train_bytes"] > a["peak_train_bytes"]
+    assert score["policy"] == "score" and score["generated_tokens"] == 0

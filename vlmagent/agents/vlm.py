@@ -16,6 +16,7 @@ logits, and the value head's estimate. Departures from a textbook actor-critic:
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -373,6 +374,9 @@ def dry_run_report(cfg: VLMConfig, num_actions: int, *, env: str = "fetch",
         "dtype": str(dtype).replace("torch.", ""),
         "num_actions": num_actions,
         "scoring": cfg.scoring,
+        "policy": cfg.policy,
+        # The generating policy's rows: the prompt, then max_new_tokens written ones.
+        "generated_tokens": int(cfg.max_new_tokens) if cfg.policy == "generate" else 0,
         "minibatch_size": minibatch_size,
         "row_tokens": rows.packed if cfg.scoring == "prefix" else sum(rows.full),
         "prefix_tokens": rows.prefix,
@@ -421,10 +425,24 @@ def _dry_run_rows(cfg: VLMConfig, config: Any, family: Any, peft_model: Any, sou
                                 use_text=cfg.use_text)
         scorer = ActionScorer(peft_model, processor, family, prompts, mode=cfg.scoring)
         images = np.asarray(obs["image"])[None] if use_image else None
-        enc = scorer.encode(images, [obs["text"]], actions)
+        if cfg.policy == "generate":
+            gen = prompts.generation_prompt(obs["text"], actions, cfg.instruction)
+            enc = scorer.encode_generation(images, [gen])
+            enc = scorer.with_continuations(enc, [[0] * int(cfg.max_new_tokens)])
+        else:
+            enc = scorer.encode(images, [obs["text"]], actions)
         return memory.encoded_row_tokens(enc, family.name, config, image_size, use_image)
     state = (cfg.state_template.format(obs["text"]) if cfg.use_text
              else cfg.state_template.replace("{}", ""))
+    if cfg.policy == "generate":
+        # One continuation: the longest output the policy may write, every token scored.
+        from vlmagent.answers import instruction
+
+        rows = memory.estimate_row_tokens(
+            family.name, config, f"{state} {instruction(actions, cfg.instruction)}", [""],
+            ["x"], image_size, use_image)
+        n = int(cfg.max_new_tokens)
+        return dataclasses.replace(rows, continuations=[n], scored=[n])
     return memory.estimate_row_tokens(
         family.name, config, state, [cfg.action_template.format(a) for a in actions], actions,
         image_size, use_image,
