@@ -329,3 +329,22 @@ def test_the_dry_run_counts_the_written_tokens(tiny_model_dir, tmp_path, process
     assert b["prefix_tokens"] == a["prefix_tokens"] > score["prefix_tokens"]  # the instruction
     assert b["logit_bytes"] > a["logit_bytes"] and b["peak_train_bytes"] > a["peak_train_bytes"]
     assert score["policy"] == "score" and score["generated_tokens"] == 0
+
+
+def test_the_grid_runs_both_policies_on_the_same_episodes(tmp_path):
+    from typer.testing import CliRunner
+
+    from vlmagent.cli import app
+
+    res = CliRunner().invoke(app, [
+        "compare", "--env", "frozenlake", "--max-steps", "2", "--agents",
+        "zeroshot,zeroshot-gen", "--seeds", "1", "--episodes", "2", "--out",
+        str(tmp_path / "grid"), "--json"])
+    assert res.exit_code == 0, res.output
+    rows = {r["label"]: r for r in json.loads(res.output.strip().splitlines()[-1])["table"]}
+    assert set(rows) == {"VLM zero-shot", "VLM-gen zero-shot"}
+    assert rows["VLM zero-shot"]["invalid_share"] is None
+    assert 0 <= rows["VLM-gen zero-shot"]["invalid_share"] <= 1
+    score, gen = (json.loads((tmp_path / "grid" / "frozenlake" / f"{a}-seed1" /
+                              "result.json").read_text()) for a in ("zeroshot", "zeroshot-gen"))
+    assert score["seeds"] == gen["seeds"] and gen["policy"] == "generate"

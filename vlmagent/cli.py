@@ -614,7 +614,8 @@ def compare(
         typer.Option("--env", "-e", help="Run the grid on this env (repeat for several)."),
     ] = None,
     agents: Annotated[
-        str, typer.Option("--agents", help="Grid agents, comma-separated: vlm,zeroshot,cnn,random.")
+        str, typer.Option("--agents", help="Grid agents, comma-separated: vlm,zeroshot,cnn,random "
+                          "(vlm-gen, zeroshot-gen: the VLM with --policy generate).")
     ] = "vlm,zeroshot,cnn,random",
     seeds: Annotated[int, typer.Option("--seeds", help="Grid seeds per (env, agent).")] = 3,
     total_steps: Annotated[

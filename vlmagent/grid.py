@@ -30,7 +30,10 @@ from typing import Any, Protocol
 from vlmagent.errors import VlmAgentError
 from vlmagent.rundir import RunDir, has_result
 
-GRID_AGENTS = ("vlm", "zeroshot", "cnn", "random")
+GRID_AGENTS = ("vlm", "zeroshot", "cnn", "random", "vlm-gen", "zeroshot-gen")
+#: Grid agents of the generating VLM policy (``--policy generate``): the same cells as
+#: ``vlm`` and ``zeroshot``, on the same seeds and evaluation episodes.
+GENERATING = ("vlm-gen", "zeroshot-gen")
 
 
 @dataclass(frozen=True)
@@ -43,11 +46,21 @@ class Cell:
     path: Path
 
     @property
+    def kind(self) -> str:
+        """The agent kind of the cell (``vlm`` for every VLM cell)."""
+        return "vlm" if self.agent.startswith(("vlm", "zeroshot")) else self.agent
+
+    @property
+    def policy(self) -> dict[str, str]:
+        """The VLM policy option of the cell (``generate`` for the ``-gen`` agents)."""
+        return {"policy": "generate"} if self.agent in GENERATING else {}
+
+    @property
     def trains(self) -> bool:
         """PPO trains this cell's agent (``zeroshot`` is the VLM without training)."""
         from vlmagent.agents import AGENTS
 
-        return self.agent in AGENTS and AGENTS[self.agent].trains
+        return not self.agent.startswith("zeroshot") and AGENTS[self.kind].trains
 
     @property
     def eval_path(self) -> Path:
@@ -105,7 +118,7 @@ def run_cell(
     state = cell.state()
     if state == "done":
         return None
-    vlm_opts = {"model": model} if model else {}
+    vlm_opts = {**({"model": model} if model else {}), **cell.policy}
     if cell.trains:
         result = None
         if state == "resume":
@@ -115,13 +128,13 @@ def run_cell(
             if cell.path.exists():  # a run that died before its first checkpoint: start over
                 shutil.rmtree(cell.path)
             config = runs.ppo_config(
-                cell.agent, preset, {"total_steps": total_steps, "seed": cell.seed}
+                cell.kind, preset, {"total_steps": total_steps, "seed": cell.seed}
             )
             options = {}
-            if cell.agent == "vlm":
-                options = runs.agent_options(cell.agent, preset, vlm_opts)
+            if cell.kind == "vlm":
+                options = runs.agent_options(cell.kind, preset, vlm_opts)
             result = runs.start_training(
-                cell.agent,
+                cell.kind,
                 cell.env,
                 config,
                 cell.path,
@@ -138,7 +151,7 @@ def run_cell(
             env_options=dict(info.get("env_options") or env_opts), on_episode=on_episode,
             extra={"checkpoint": str(final.resolve()), "global_step": info.get("global_step")},
         ).row
-    kind = "vlm" if cell.agent == "zeroshot" else "random"
+    kind = cell.kind
     agent = runs.build_agent(kind, cell.env, env_opts, vlm_opts if kind == "vlm" else {}, cell.seed)
     return runs.evaluate_to_result(
         agent, cell.env, cell.path, kind="zeroshot", episodes=episodes, seed=cell.seed,
