@@ -86,7 +86,7 @@ def test_unknown_agent_kind_is_a_one_line_error():
 
 #: The flat keys of every run's config.json "ppo" (old run folders must keep loading).
 FLAT_KEYS = {
-    "total_steps", "num_envs", "num_steps", "seed",
+    "total_steps", "num_envs", "num_steps", "seed", "invalid_penalty",
     "gamma", "gae_lambda", "advantage", "group_size", "step_weight", "group_scale",
     "episode_mean", "drop_zero_groups", "bootstrap_truncation",
     "clip_coef", "clip_vloss", "ent_coef", "vf_coef", "kl_coef", "max_kl", "norm_adv",

@@ -355,7 +355,7 @@ def zeroshot(
     console = _console()
     with _loading(console, "model", json_ or agent != "vlm"):
         policy = make_agent(agent, env=env, env_options=env_opts, **opts)
-    out = out or runs.default_run_dir("zeroshot", env, agent, seed)
+    out = out or runs.default_run_dir("zeroshot", env, runs.run_name(agent, opts), seed)
     with _episode_progress(env, episodes, quiet=json_) as on_episode:
         ev = runs.evaluate_to_result(
             policy, env, out, kind="zeroshot", episodes=episodes, seed=seed, greedy=greedy,
@@ -453,7 +453,7 @@ def train(
             report = runs.cnn_dry_run_report(env, env_opts, opts, config.seed)
             typer.echo(json.dumps(report)) if json_ else _print_report(report)
         return
-    out = out or runs.default_run_dir("train", env, agent, config.seed)
+    out = out or runs.default_run_dir("train", env, runs.run_name(agent, opts), config.seed)
     result = _run_training(
         lambda cb: runs.start_training(agent, env, config, out, env_options=env_opts,
                                        agent_options=opts, on_update=cb,
@@ -574,7 +574,8 @@ def eval_(
         policy, info = runs.load_for_eval(checkpoint)
     env, env_opts = info["env"], dict(info.get("env_options") or {})
     title = f"{env}: {policy.kind} checkpoint at step {info.get('global_step')}"
-    out = out or runs.default_run_dir("eval", env, policy.kind, seed)
+    name = runs.run_name(policy.kind, {"policy": "generate"} if policy.generates else {})
+    out = out or runs.default_run_dir("eval", env, name, seed)
     with _episode_progress(env, episodes, quiet=json_) as on_episode:
         ev = runs.evaluate_to_result(
             policy, env, out, kind="eval", episodes=episodes, seed=seed, greedy=greedy,

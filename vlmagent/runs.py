@@ -25,6 +25,12 @@ RUNS_ROOT = Path("runs")
 HTML_EPISODES = 5
 
 
+def run_name(agent: str, options: dict[str, Any]) -> str:
+    """The agent's part of a default run folder's name: the kind, ``vlm-gen`` for the
+    generating VLM policy (so its runs and results never share the scoring one's)."""
+    return f"{agent}-gen" if agent == "vlm" and options.get("policy") == "generate" else agent
+
+
 def default_run_dir(
     command: str, env: str | None = None, agent: str | None = None, seed: int | None = None
 ) -> Path:

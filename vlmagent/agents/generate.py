@@ -24,7 +24,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-import numpy as np
 import torch
 
 from vlmagent.agents.base import Choice, Decision, Inspection, Obs
@@ -77,10 +76,15 @@ class GeneratingVLMAgent(VLMAgent):
         return [self.generation_prompt(text)]
 
     def _encode_prompts(self, obs: Obs) -> EncodedStates:
+        """The generation prompts of a batch, encoded (from the cache of recent states:
+        the rollout and every update epoch encode the same states)."""
         texts = [str(t) for t in obs["text"]]
         images = obs.get("image") if self.prompts.use_image else None
         if self.prompts.use_image and images is None:
             raise VlmAgentError("this agent uses images but the observation has none")
+        return self._encode(images, texts)
+
+    def _encode_uncached(self, images: Any, texts: list[str]) -> EncodedStates:
         prompts = [self.prompts.generation_prompt(t, self.action_names, self.cfg.instruction)
                    for t in texts]
         return self.scorer.encode_generation(images, prompts)
@@ -229,19 +233,6 @@ class GeneratingVLMAgent(VLMAgent):
     def policy(self, obs: Obs) -> tuple[torch.Tensor, torch.Tensor]:
         raise VlmAgentError("the generating policy writes its action; it has no action "
                             "probabilities (use --policy score for them)")
-
-    def model_images(self, obs: Obs) -> list[np.ndarray | None]:
-        from vlmagent.agents.vlm import pixels_to_image
-
-        texts = list(obs["text"])
-        if not self.prompts.use_image or obs.get("image") is None:
-            return [None] * len(texts)
-        enc = self._encode_prompts(obs)
-        if enc.image_inputs is None or "pixel_values" not in enc.image_inputs:
-            return [None] * len(texts)
-        ip = getattr(self.loaded.processor, "image_processor", None)
-        pv = enc.image_inputs["pixel_values"]
-        return [pixels_to_image(pv[b], ip) for b in range(len(texts))]
 
 
 class VLMPolicies:

@@ -178,7 +178,7 @@ class VLMAgent(Agent):
         missing = [b for b, k in enumerate(keys) if k not in self._encodings]
         if missing:
             sub = None if images is None else np.stack([np.asarray(images[b]) for b in missing])
-            enc = self.scorer.encode(sub, [texts[b] for b in missing], self.action_names)
+            enc = self._encode_uncached(sub, [texts[b] for b in missing])
             for j, b in enumerate(missing):
                 self._encodings[keys[b]] = enc.select(j)
         batch = merge_encoded([self._encodings[k] for k in keys])
@@ -187,6 +187,10 @@ class VLMAgent(Agent):
         while len(self._encodings) > self.encode_cache_size:
             self._encodings.popitem(last=False)
         return batch, keys
+
+    def _encode_uncached(self, images: Any, texts: list[str]) -> EncodedStates:
+        """The encoding of a batch (what :meth:`_encode_keyed` keeps per state)."""
+        return self.scorer.encode(images, texts, self.action_names)
 
     def _score(self, obs: Obs):
         texts = list(obs["text"])
