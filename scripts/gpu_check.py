@@ -11,6 +11,11 @@ models. Checks:
   4-bit NF4 (dims large enough for the bitsandbytes kernels); prefix and full scoring
   agree (max |difference| of the action log-likelihoods, bf16 tolerance stated in the
   line); the LoRA gradients after a no-grad rollout forward are finite and not all zero.
+- ``generate/<name>/<bf16|4bit>``: the generating policy (``--policy generate``) of each
+  family writes a few tokens with ``generate`` on ``cuda``; the sampler's log-probabilities
+  agree with the teacher-forced ones (per written token, bf16 tolerance stated in the
+  line), and the LoRA gradients of the teacher-forced log-probability are finite and not
+  all zero.
 - ``ppo``: two PPO updates of the tiny Idefics v1 model in 4-bit, a checkpoint, a resume
   to a third update, an evaluation of the final checkpoint.
 - ``throughput``: VLM-PPO steps/s and peak GPU memory (``torch.cuda.max_memory_allocated``)
@@ -115,6 +120,36 @@ def check_family(model_dir: Path, quantize: str) -> dict[str, Any]:
         "max_abs_prefix_minus_full": diff, "tolerance": tolerance,
         "lora_grads": len(grads), "grads_finite": bool(finite), "grads_nonzero": bool(nonzero),
         "peak_gpu_mb": _peak_mb(),
+    }
+
+
+#: Per written token, the sampler's log-probability (generate: KV cache, left padding)
+#: against teacher forcing (one packed forward), in bf16; fp32 agrees to 1e-4 (tests).
+GEN_BF16_TOLERANCE_PER_TOKEN = 0.1
+
+
+def check_generate(model_dir: Path, quantize: str) -> dict[str, Any]:
+    import torch
+
+    agent = build_agent(model_dir, quantize, policy="generate", max_new_tokens=8)
+    obs = sample_obs()
+    torch.manual_seed(0)
+    d = agent.decide(obs)
+    sampled = torch.tensor([s.sampler_logprob for s in d.samples])
+    tokens = torch.tensor([len(s.tokens) for s in d.samples])
+    per_token = float(((d.logprobs.double() - sampled.double()).abs() / tokens).max())
+    logprob, _, value, _ = agent.evaluate_full(obs, d.actions, d.samples)
+    (logprob.sum() + value.sum()).backward()
+    grads = [p.grad for p in agent.trainable_groups()["policy"] if p.grad is not None]
+    finite = all(torch.isfinite(g).all() for g in grads)
+    nonzero = any(g.abs().sum() > 0 for g in grads)
+    tolerance = FP32_TOLERANCE if DEVICE["name"] == "cpu" else GEN_BF16_TOLERANCE_PER_TOKEN
+    return {
+        "ok": bool(per_token <= tolerance and grads and finite and nonzero),
+        "max_abs_sampler_minus_teacher_per_token": per_token, "tolerance": tolerance,
+        "tokens_written": tokens.tolist(),
+        "invalid": int(d.invalid.sum()), "lora_grads": len(grads),
+        "grads_finite": bool(finite), "grads_nonzero": bool(nonzero), "peak_gpu_mb": _peak_mb(),
     }
 
 
@@ -251,6 +286,8 @@ def main() -> int:
                 label = "bf16" if quantize == "none" else "4bit"
                 rows.append(run_check(f"family/{family}/{label}", check_family, dirs[family],
                                       quantize))
+                rows.append(run_check(f"generate/{family}/{label}", check_generate,
+                                      dirs[family], quantize))
         idefics = dirs.get("idefics") or build_tiny_model("idefics", work / "idefics",
                                                           size=size)
         rows.append(run_check("ppo", check_ppo, idefics, work))
