@@ -16,7 +16,7 @@ from vlmagent.answers import parse_answer
 from vlmagent.checkpoint import rebuild_agent
 from vlmagent.errors import VlmAgentError
 from vlmagent.evaluate import evaluate
-from vlmagent.generation import Generated, reasoning_length, warp
+from vlmagent.generation import reasoning_length, warp
 from vlmagent.ppo.config import preset
 from vlmagent.ppo.trainer import TIMING_KEYS, resume, train
 from vlmagent.seeding import seed_everything
@@ -181,12 +181,23 @@ def test_invalid_steps_take_the_fallback_and_pay_the_penalty(tiny_model_dir):
         agent_for(tiny_model_dir("llama"), fallback_action="jump")
 
 
-def test_a_valid_answer_is_acted_on():
-    names = ["turn left", "turn right", "move forward"]
-    sample = Generated((1, 2), "<think>x</think><answer>Turn Right</answer>",
-                       parse_answer("<think>x</think><answer>Turn Right</answer>", names),
-                       1, 1, -1.0)
-    assert sample.valid and sample.action == 1
+def test_a_written_valid_answer_is_the_action_taken(tiny_model_dir):
+    """Reading a written output: decoded, parsed, the named action taken; the reasoning is
+    the tokens before <answer>; the sampler's log-probability is the weighted sum."""
+    agent = agent_for(tiny_model_dir("llama"), reasoning_weight=0.5,
+                      fallback_action="move left")
+    tok = agent.scorer.tokenizer
+    for text, action, valid in [
+            ("<think>ahead</think><answer> Move  Forward</answer>", "move forward", True),
+            ("<think>move forward</think>", "move left", False),
+            ("<answer>jump</answer>", "move left", False)]:
+        ids = tuple(tok(text, add_special_tokens=False)["input_ids"])
+        sample = agent._read(ids, torch.full((len(ids),), -1.0))
+        assert sample.text == text and sample.valid == valid
+        assert sample.action == agent.action_names.index(action)
+        r = sample.reasoning_tokens
+        assert tok.decode(list(ids[:r])) == text.split("<answer>")[0]
+        assert sample.sampler_logprob == pytest.approx(-(0.5 * r + (len(ids) - r)))
 
 
 def test_kl_settings_that_need_every_actions_probability_are_refused(tiny_model_dir, tmp_path):
@@ -348,3 +359,34 @@ def test_the_grid_runs_both_policies_on_the_same_episodes(tmp_path):
     score, gen = (json.loads((tmp_path / "grid" / "frozenlake" / f"{a}-seed1" /
                               "result.json").read_text()) for a in ("zeroshot", "zeroshot-gen"))
     assert score["seeds"] == gen["seeds"] and gen["policy"] == "generate"
+
+
+def test_rows_that_stop_early_do_not_change_the_others_draws(tiny_model_dir):
+    """Each episode's output depends on its own generator only, also when the rows of a
+    batch end at different lengths (here: a random half of the vocabulary ends a row)."""
+    agent = agent_for(tiny_model_dir("llama"), max_new_tokens=10)
+    vocab = agent.scorer.hf_model.get_output_embeddings().weight.shape[0]
+    agent.stop_ids = set(range(0, vocab, 3))
+    options = {**OPTIONS, "max_steps": 3}
+    one = evaluate(agent, ENV, episodes=3, env_options=options, num_envs=1, record=3)
+    three = evaluate(agent, ENV, episodes=3, env_options=options, num_envs=3, record=3)
+    written = [[s.generated for s in r.steps] for r in one.records]
+    assert written == [[s.generated for s in r.steps] for r in three.records]
+    lengths = {len(agent.scorer.tokenizer(t, add_special_tokens=False)["input_ids"])
+               for r in written for t in r}
+    assert len(lengths) > 1  # the rows did stop at different lengths
+
+
+def test_a_row_ends_at_its_own_answer_close_not_at_the_prompts(loaded):
+    from vlmagent.generation import StopAtEnd
+
+    tok = loaded("llama").processor
+    tok = getattr(tok, "tokenizer", tok)
+    prompt = tok("answer inside <answer></answer>", add_special_tokens=False)["input_ids"]
+    answer = tok("<answer>up</answer>", add_special_tokens=False)["input_ids"]
+    ids = torch.tensor([prompt + answer])
+    stop = StopAtEnd(tok, set(), len(prompt), 1)
+    for n in range(1, len(answer) + 1):
+        done = stop(ids[:, :len(prompt) + n], None)
+        assert bool(done[0]) == (n == len(answer))
+    assert stop.lengths == [len(answer)]

@@ -92,23 +92,28 @@ class TokenSampler:
     """A ``generate`` logits processor that draws each row's next token itself (module
     docstring): from :func:`warp`'s distribution with ``generators[row]`` (or the most
     likely token when ``greedy``), returning scores that make ``generate``'s greedy
-    choice that token. Keeps each step's tokens and their log-probabilities."""
+    choice that token. Keeps each step's tokens and their log-probabilities. A row that
+    ``stop`` says has ended draws nothing more (``generate`` pads it), so a row's draws do
+    not depend on how long the other rows of its batch run."""
 
     def __init__(self, generators: Sequence[torch.Generator] | None, temperature: float,
-                 top_p: float, greedy: bool, banned: Sequence[int] = ()) -> None:
+                 top_p: float, greedy: bool, banned: Sequence[int] = (),
+                 stop: StopAtEnd | None = None) -> None:
         self.generators = generators
         self.temperature, self.top_p, self.greedy = temperature, top_p, greedy
         self.banned = list(banned)
+        self.stop = stop
         self.logprobs: list[torch.Tensor] = []  # per step (B,)
 
     def __call__(self, input_ids: torch.Tensor, scores: torch.Tensor) -> torch.Tensor:
         logp = warp(scores, self.temperature, self.top_p, self.banned)  # (B, V)
-        if self.greedy:
-            tokens = logp.argmax(-1)
-        else:
+        tokens = logp.argmax(-1)
+        if not self.greedy:
             probs = logp.exp().cpu()
-            tokens = torch.stack([torch.multinomial(probs[b], 1, generator=g)[0]
-                                  for b, g in enumerate(self.generators)]).to(logp.device)
+            ended = self.stop.lengths if self.stop is not None else [None] * len(probs)
+            for b, g in enumerate(self.generators):
+                if ended[b] is None:
+                    tokens[b] = torch.multinomial(probs[b], 1, generator=g)[0]
         self.logprobs.append(logp.gather(-1, tokens[:, None]).squeeze(-1).detach().cpu())
         out = torch.full_like(scores, float("-inf"))
         return out.scatter(-1, tokens[:, None], 0.0)
@@ -130,7 +135,10 @@ class StopAtEnd:
         for b in range(input_ids.shape[0]):
             if self.lengths[b] is None:
                 last = int(input_ids[b, -1])
-                tail = self.tokenizer.decode(input_ids[b, -8:].tolist())
+                # The written tokens only (the prompt's instruction names the tags too);
+                # every token of the tag holds at least one of its characters.
+                written = input_ids[b, self.prompt_len:][-len(ANSWER_CLOSE):]
+                tail = self.tokenizer.decode(written.tolist())
                 if last in self.stop_ids or ANSWER_CLOSE in tail:
                     self.lengths[b] = n
             done[b] = self.lengths[b] is not None

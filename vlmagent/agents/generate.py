@@ -128,8 +128,9 @@ class GeneratingVLMAgent(VLMAgent):
         inputs = self._generate_inputs(enc)
         b_count, width = inputs["input_ids"].shape
         cfg, tok = self.cfg, self.scorer.tokenizer
-        sampler = TokenSampler(generators, cfg.temperature, cfg.top_p, greedy, self.banned)
         stop = StopAtEnd(tok, self.stop_ids, width, b_count)
+        sampler = TokenSampler(generators, cfg.temperature, cfg.top_p, greedy, self.banned,
+                               stop)
         hf = self.scorer.hf_model
         pad = self.scorer._pad_id()
         from transformers import LogitsProcessorList, StoppingCriteriaList
