@@ -213,6 +213,7 @@ def _lines(run):
             for x in (run / "metrics.jsonl").read_text().splitlines()]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("family", FAMILIES)
 def test_every_family_trains_checkpoints_and_evaluates_with_the_generating_policy(
         tiny_model_dir, family, tmp_path):
@@ -239,6 +240,8 @@ def test_every_family_trains_checkpoints_and_evaluates_with_the_generating_polic
     assert stats.invalid_share == 1.0 and stats.invalid == stats.lengths
     step = stats.records[0].steps[0]
     assert step.probs is None and step.answer != "valid" and step.generated is not None
+    resumed = resume(tmp_path / "run", total_steps=8)  # one more update from the checkpoint
+    assert resumed.global_step == 8 and len(_lines(tmp_path / "run")) == 2
 
 
 def test_generating_resume_after_ctrl_c_is_exact(tiny_model_dir, tmp_path):

@@ -474,6 +474,7 @@ def _run_training(run: Callable[[Any], Any], json_: bool) -> Any:
     progress = Progress(
         *_progress_columns(TextColumn(
             "{task.fields[sps]} steps/s  return {task.fields[ret]}  success {task.fields[succ]}"
+            "{task.fields[invalid]}"
         )),
         console=_console(),
     )
@@ -486,7 +487,7 @@ def _run_training(run: Callable[[Any], Any], json_: bool) -> Any:
         if not task:
             progress.start()
             task.append(progress.add_task("training", total=m["total_steps"], sps="-",
-                                          ret="-", succ="-"))
+                                          ret="-", succ="-", invalid=""))
         progress.update(
             task[0],
             completed=m["global_step"],
@@ -495,6 +496,9 @@ def _run_training(run: Callable[[Any], Any], json_: bool) -> Any:
             sps=fmt(m.get("sps"), ".0f"),
             ret=fmt(m.get("mean_return"), ".3f"),
             succ=fmt(m.get("success_rate"), ".0%"),
+            # A generating policy's share of invalid steps in the last rollout.
+            invalid="" if m.get("invalid_share") is None
+            else f"  invalid {m['invalid_share']:.0%}",
         )
 
     try:
