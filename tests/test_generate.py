@@ -393,3 +393,41 @@ def test_a_row_ends_at_its_own_answer_close_not_at_the_prompts(loaded):
         done = stop(ids[:, :len(prompt) + n], None)
         assert bool(done[0]) == (n == len(answer))
     assert stop.lengths == [len(answer)]
+
+
+GENERATE_DDP = """
+import hashlib, json, sys
+from dataclasses import replace
+from pathlib import Path
+import torch
+from vlmagent.agents import make_agent
+from vlmagent.ppo.config import preset
+from vlmagent.ppo.trainer import train
+from vlmagent.ppo.distributed import make_accelerator
+from vlmagent.seeding import seed_everything
+
+out = Path(sys.argv[1])
+acc = make_accelerator()
+env, options = "MiniGrid-Empty-5x5-v0", {"image_size": 32}
+seed_everything(100 + acc.process_index)  # different value heads: rank 0's must win
+agent = make_agent("vlm", env=env, env_options=options, model=MODEL, policy="generate",
+                   max_new_tokens=3, lora_r=4, dtype="fp32")
+cfg = replace(preset("default", "vlm"), total_steps=16, num_envs=2, num_steps=2,
+              num_minibatches=1, final_eval_episodes=0, invalid_penalty=0.1)
+res = train(agent, env, cfg, out, env_options=options, accelerator=acc)
+flat = torch.cat([p.detach().flatten() for p in agent.parameters() if p.requires_grad])
+(out / f"rank{acc.process_index}.json").write_text(json.dumps({
+    "final": hashlib.sha1(flat.numpy().tobytes()).hexdigest(), "step": res.global_step}))
+"""
+
+
+@pytest.mark.slow
+def test_two_processes_train_one_generating_policy(tiny_model_dir, tmp_path, two_processes):
+    out = tmp_path / "run"
+    model = str(tiny_model_dir("llama"))
+    two_processes(GENERATE_DDP.replace("MODEL", repr(model)), out)
+    ranks = [json.loads((out / f"rank{r}.json").read_text()) for r in (0, 1)]
+    assert ranks[0]["final"] == ranks[1]["final"] and ranks[0]["step"] == 16
+    lines = _lines(out)
+    assert [m["global_step"] for m in lines] == [8, 16]
+    assert all(m["invalid_share"] == 1.0 for m in lines)

@@ -428,7 +428,8 @@ def collect_rollout(agent: Agent, runner: EnvRunner, num_steps: int,
             all_logprobs.append(d.all_logprobs.float().cpu())
         if d.samples is not None:
             samples.append(list(d.samples))
-            invalid[step] = d.invalid
+            # An autoreset step ignores its action: not an invalid step of the env's.
+            invalid[step] = d.invalid & ~torch.as_tensor(runner.next_done)
         actions[step] = d.actions.cpu()
         logprobs[step] = d.logprobs.float().cpu()
         values[step] = d.values.float().cpu()
