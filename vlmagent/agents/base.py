@@ -4,7 +4,11 @@ CleanRL-style: ``act(obs) -> (actions, logprobs, values)`` and
 ``evaluate_actions(obs, actions) -> (logprobs, entropy, values)``. Subclasses only
 implement :meth:`Agent.policy`, which maps a batched observation to action logits and
 state values; sampling, log-probabilities and entropy are shared here so PPO, eval,
-zero-shot and compare never branch on the agent type.
+zero-shot and compare never branch on the agent type. The rollout steps with
+:meth:`Agent.decide`, evaluation with :meth:`Agent.choose`; a policy that writes its
+action instead of giving a distribution over them (the generating VLM,
+:mod:`vlmagent.agents.generate`) overrides those two, :meth:`Agent.value` and
+:meth:`Agent.evaluate_full`, and returns what it wrote in :attr:`Decision.samples`.
 
 A batched observation is what a vector env returns: ``{"image": uint8 (B, H, W, 3),
 "text": B strings}`` (numpy arrays or sequences; agents convert what they need).
