@@ -285,10 +285,12 @@ def test_evaluation_does_not_depend_on_batching_and_greedy_is_deterministic(tiny
 
 
 # --------------------------------------------------------------------------- the commands
-def test_the_commands_take_the_generating_policy_and_eval_keeps_it(tmp_path):
+def test_the_commands_take_the_generating_policy_and_eval_keeps_it(tmp_path, monkeypatch):
     """zeroshot, train and eval with --policy generate on the bundled model: the results
     carry the policy and the invalid share, the checkpoint records the policy (eval uses it
-    without being told), the table shows the invalid steps and the page the written text."""
+    without being told), the table shows the invalid steps and the page the written text;
+    compare labels the training curve and the evaluation apart from the scoring policy's,
+    with their invalid shares; the default folders are the vlm-gen ones."""
     from typer.testing import CliRunner
 
     from vlmagent.cli import app
@@ -303,7 +305,7 @@ def test_the_commands_take_the_generating_policy_and_eval_keeps_it(tmp_path):
     row = json.loads((tmp_path / "zs" / "result.json").read_text())
     assert row["policy"] == "generate" and 0 <= row["invalid_share"] <= 1
     assert len(row["invalid"]) == 2
-    res = runner.invoke(app, ["train", *small, "--total-steps", "4", "--num-envs", "2",
+    res = runner.invoke(app, ["train", *small, "--total-steps", "8", "--num-envs", "2",
                               "--num-steps", "2", "--num-minibatches", "1",
                               "--final-eval-episodes", "0", "--invalid-penalty", "0.1",
                               "--out", str(tmp_path / "run")])
@@ -315,8 +317,18 @@ def test_the_commands_take_the_generating_policy_and_eval_keeps_it(tmp_path):
     assert row["policy"] == "generate" and "invalid_share" in row
     page = (tmp_path / "p.html").read_text()
     assert "Written output" in page and 'class="generated"' in page
+    res = runner.invoke(app, ["compare", str(tmp_path / "run"), str(tmp_path / "ev"), "--out",
+                              str(tmp_path / "fig.png"), "--json"])
+    assert res.exit_code == 0, res.output
+    rows = {r["label"]: r for r in json.loads(res.output.strip().splitlines()[-1])["table"]}
+    assert set(rows) == {"VLM-gen-PPO", "VLM-gen-PPO (eval)"}
+    assert all(r["invalid_share"] == 1.0 for r in rows.values())
     res = runner.invoke(app, ["zeroshot", *small, "--top-p", "0", "--episodes", "1"])
     assert res.exit_code != 0 and "top_p" in res.output and "Traceback" not in res.output
+    monkeypatch.chdir(tmp_path)
+    res = runner.invoke(app, ["zeroshot", *small, "--episodes", "1"])
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "runs" / "zeroshot" / "frozenlake-vlm-gen-seed0" / "result.json").is_file()
 
 
 @pytest.mark.parametrize("processor_on_disk", [True, False])

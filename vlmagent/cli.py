@@ -355,7 +355,8 @@ def zeroshot(
     console = _console()
     with _loading(console, "model", json_ or agent != "vlm"):
         policy = make_agent(agent, env=env, env_options=env_opts, **opts)
-    out = out or runs.default_run_dir("zeroshot", env, runs.run_name(agent, opts), seed)
+    name = runs.run_name(agent, runs.agent_policy(policy))
+    out = out or runs.default_run_dir("zeroshot", env, name, seed)
     with _episode_progress(env, episodes, quiet=json_) as on_episode:
         ev = runs.evaluate_to_result(
             policy, env, out, kind="zeroshot", episodes=episodes, seed=seed, greedy=greedy,
@@ -453,7 +454,8 @@ def train(
             report = runs.cnn_dry_run_report(env, env_opts, opts, config.seed)
             typer.echo(json.dumps(report)) if json_ else _print_report(report)
         return
-    out = out or runs.default_run_dir("train", env, runs.run_name(agent, opts), config.seed)
+    out = out or runs.default_run_dir("train", env, runs.run_name(agent, opts.get("policy")),
+                                config.seed)
     result = _run_training(
         lambda cb: runs.start_training(agent, env, config, out, env_options=env_opts,
                                        agent_options=opts, on_update=cb,
@@ -578,7 +580,7 @@ def eval_(
         policy, info = runs.load_for_eval(checkpoint)
     env, env_opts = info["env"], dict(info.get("env_options") or {})
     title = f"{env}: {policy.kind} checkpoint at step {info.get('global_step')}"
-    name = runs.run_name(policy.kind, {"policy": "generate"} if policy.generates else {})
+    name = runs.run_name(policy.kind, runs.agent_policy(policy))
     out = out or runs.default_run_dir("eval", env, name, seed)
     with _episode_progress(env, episodes, quiet=json_) as on_episode:
         ev = runs.evaluate_to_result(

@@ -25,10 +25,15 @@ RUNS_ROOT = Path("runs")
 HTML_EPISODES = 5
 
 
-def run_name(agent: str, options: dict[str, Any]) -> str:
+def run_name(kind: str, policy: str | None) -> str:
     """The agent's part of a default run folder's name: the kind, ``vlm-gen`` for the
     generating VLM policy (so its runs and results never share the scoring one's)."""
-    return f"{agent}-gen" if agent == "vlm" and options.get("policy") == "generate" else agent
+    return f"{kind}-gen" if kind == "vlm" and policy == "generate" else kind
+
+
+def agent_policy(agent: Any) -> str | None:
+    """A VLM agent's policy (``score`` or ``generate``); None for the other agents."""
+    return agent.cfg.policy if agent.kind == "vlm" else None
 
 
 def default_run_dir(
@@ -252,9 +257,9 @@ def evaluate_to_result(
     stats = evaluate(agent, env, episodes=episodes, seed=seed, greedy=greedy,
                      env_options=env_opts, on_episode=on_episode,
                      record=episodes if html is not None else 0)
-    policy = {"policy": agent.cfg.policy} if agent.kind == "vlm" else {}
+    policy = agent_policy(agent)
     row = result_row(kind, env, agent.kind, agent_model(agent), seed, greedy, stats,
-                     **policy, **(extra or {}))
+                     **({} if policy is None else {"policy": policy}), **(extra or {}))
     if gif is not None:
         from vlmagent.gif import record_gif
 

@@ -145,6 +145,16 @@ class EncodedStates:
         )
 
 
+def _value_position(offsets: Sequence[Sequence[int]], state_end: int, fallback: int,
+                    cut: int, shift: int) -> int:
+    """Index of the value head's token: the last one holding state-prompt characters (else
+    ``fallback``), in the spliced sequence (tokens at or after ``cut``, the text after the
+    image, move by ``shift``; those before it keep their index)."""
+    state_tokens = _overlapping(offsets, 0, state_end)
+    pos = state_tokens[-1] if state_tokens else fallback
+    return pos if pos < cut else pos + shift
+
+
 def value_input_size(hidden_size: int, value_input: str) -> int:
     """Width of the value head's input for a model of this hidden size."""
     return hidden_size * (2 if value_input == "last+mean" else 1)
@@ -481,25 +491,7 @@ class ActionScorer:
         if a_count == 0:
             raise VlmAgentError("no actions to score")
         prompts = [self.prompts.build(t, actions) for t in texts]  # (B, A)
-        flat = [p for row in prompts for p in row]
-        add_special = flat[0].add_special_tokens
-        enc = self.tokenizer(
-            [p.text for p in flat], add_special_tokens=add_special,
-            return_offsets_mapping=True,
-        )
-        ids = [list(x) for x in enc["input_ids"]]
-        offs = [list(x) for x in enc["offset_mapping"]]
-        use_image = flat[0].has_image
-        pil = [_to_pil(images[b]) for b in range(b_count)] if use_image else None
-
-        image_inputs = None
-        heads: list[list[int]] = [[] for _ in range(b_count)]  # expanded ids before the tail
-        cut = [0] * b_count  # index in OUR tokenization where the tail starts
-        if use_image and self.family.processor_expands_image:
-            image_inputs, heads, cut = self._expand_images(prompts, ids, offs, pil, add_special)
-        elif use_image:
-            image_inputs = self.cross_attention.pixel_inputs(pil)
-
+        ids, offs, image_inputs, heads, cut = self._tokenize(prompts, images)
         seqs, starts, ends, values, words = [], [], [], [], []
         for b in range(b_count):
             row_seq, row_s, row_e, row_w = [], [], [], []
@@ -516,54 +508,65 @@ class ActionScorer:
                 row_e.append(own[-1] + 1 + shift)
                 row_w.append(max(1, len(actions[a].split())))
                 if a == 0:
-                    state_tokens = _overlapping(offs[k], 0, p.state_end)
-                    vpos = state_tokens[-1] if state_tokens else own[0] - 1
-                    # Tokens before the image keep their index; after it they shift.
-                    values.append(vpos if vpos < cut[b] else vpos + shift)
+                    values.append(_value_position(offs[k], p.state_end, own[0] - 1, cut[b],
+                                                  shift))
             seqs.append(row_seq)
             starts.append(row_s)
             ends.append(row_e)
             words.append(row_w)
-
-        image_masks = None
-        if self.cross_attention is not None:
-            image_masks = self.cross_attention.token_masks(seqs, use_image)
-        return EncodedStates(seqs, starts, ends, values, words, image_inputs, image_masks)
+        return EncodedStates(seqs, starts, ends, values, words, image_inputs,
+                             self._image_masks(seqs, image_inputs is not None))
 
     def encode_generation(self, images: Any, prompts: Sequence[Any]) -> EncodedStates:
         """Tokenize B generation prompts (:class:`~vlmagent.prompts.GenerationPrompt`),
         image tokens expanded as for scoring, as states with one empty continuation
         (``act_start == act_end`` = the prompt's length): the generating policy appends the
-        tokens it writes (:func:`with_continuations`)."""
-        b_count = len(prompts)
-        add_special = prompts[0].add_special_tokens
-        enc = self.tokenizer([p.text for p in prompts], add_special_tokens=add_special,
-                             return_offsets_mapping=True)
-        ids = [list(x) for x in enc["input_ids"]]
-        offs = [list(x) for x in enc["offset_mapping"]]
-        use_image = prompts[0].has_image
-        pil = [_to_pil(images[b]) for b in range(b_count)] if use_image else None
-        image_inputs = None
-        heads: list[list[int]] = [[] for _ in range(b_count)]
-        cut = [0] * b_count
-        if use_image and self.family.processor_expands_image:
-            image_inputs, heads, cut = self._expand_images([[p] for p in prompts], ids, offs,
-                                                           pil, add_special)
-        elif use_image:
-            image_inputs = self.cross_attention.pixel_inputs(pil)
+        tokens it writes (:meth:`with_continuations`)."""
+        ids, offs, image_inputs, heads, cut = self._tokenize([[p] for p in prompts], images)
         seqs, values = [], []
         for b, p in enumerate(prompts):
-            seq = heads[b] + ids[b][cut[b]:]
-            state_tokens = _overlapping(offs[b], 0, p.state_end)
-            vpos = state_tokens[-1] if state_tokens else len(ids[b]) - 1
-            values.append(vpos if vpos < cut[b] else vpos + len(heads[b]) - cut[b])
-            seqs.append([seq])
+            seqs.append([heads[b] + ids[b][cut[b]:]])
+            values.append(_value_position(offs[b], p.state_end, len(ids[b]) - 1, cut[b],
+                                          len(heads[b]) - cut[b]))
         ends = [[len(row[0])] for row in seqs]
-        image_masks = None
-        if self.cross_attention is not None:
-            image_masks = self.cross_attention.token_masks(seqs, use_image)
-        return EncodedStates(seqs, [list(e) for e in ends], ends, values, [[1]] * b_count,
-                             image_inputs, image_masks)
+        return EncodedStates(seqs, [list(e) for e in ends], ends, values, [[1]] * len(prompts),
+                             image_inputs, self._image_masks(seqs, image_inputs is not None))
+
+    def _tokenize(self, prompts: Sequence[Sequence[Any]], images: Any
+                  ) -> tuple[list[list[int]], list[list[Any]], dict[str, torch.Tensor] | None,
+                             list[list[int]], list[int]]:
+        """B x A prompts (:class:`~vlmagent.prompts.Prompt` or ``GenerationPrompt``) through
+        our tokenizer (ids and character offsets, flat in state-major order), and the images:
+        returns ``(ids, offsets, image_inputs, heads, cut)``, where per state ``heads`` holds
+        the processor's ids up to the text after the image (the image tokens expanded) and
+        ``cut`` the index in OUR ids where that text starts (both empty/0 when the family
+        expands nothing)."""
+        b_count = len(prompts)
+        flat = [p for row in prompts for p in row]
+        add_special = flat[0].add_special_tokens
+        enc = self.tokenizer(
+            [p.text for p in flat], add_special_tokens=add_special,
+            return_offsets_mapping=True,
+        )
+        ids = [list(x) for x in enc["input_ids"]]
+        offs = [list(x) for x in enc["offset_mapping"]]
+        use_image = flat[0].has_image
+        pil = [_to_pil(images[b]) for b in range(b_count)] if use_image else None
+        image_inputs = None
+        heads: list[list[int]] = [[] for _ in range(b_count)]  # expanded ids before the tail
+        cut = [0] * b_count  # index in OUR tokenization where the tail starts
+        if use_image and self.family.processor_expands_image:
+            image_inputs, heads, cut = self._expand_images(prompts, ids, offs, pil, add_special)
+        elif use_image:
+            image_inputs = self.cross_attention.pixel_inputs(pil)
+        return ids, offs, image_inputs, heads, cut
+
+    def _image_masks(self, seqs: list[list[list[int]]], use_image: bool
+                     ) -> list[list[list[int]]] | None:
+        """A cross-attending family's per-token image masks of ``seqs`` (else None)."""
+        if self.cross_attention is None:
+            return None
+        return self.cross_attention.token_masks(seqs, use_image)
 
     def with_continuations(self, enc: EncodedStates, tokens: Sequence[Sequence[int]]
                            ) -> EncodedStates:
@@ -571,13 +574,10 @@ class ActionScorer:
         ``tokens[b]``: what teacher forcing scores."""
         seqs = [[row[0][:start[0]] + list(t)]
                 for row, start, t in zip(enc.seqs, enc.act_start, tokens, strict=True)]
-        image_masks = None
-        if self.cross_attention is not None:
-            use_image = enc.image_inputs is not None
-            image_masks = self.cross_attention.token_masks(seqs, use_image)
         return EncodedStates(seqs, [list(s) for s in enc.act_start],
                              [[len(row[0])] for row in seqs], list(enc.value_pos),
-                             [[1] for _ in seqs], enc.image_inputs, image_masks)
+                             [[1] for _ in seqs], enc.image_inputs,
+                             self._image_masks(seqs, enc.image_inputs is not None))
 
     def _expand_images(self, prompts, ids, offs, pil, add_special):
         """Processor ids of each state's first prompt; returns (inputs, heads, cut)."""

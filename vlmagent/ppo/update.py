@@ -133,7 +133,7 @@ def minibatch_loss(agent: Agent, batch: UpdateBatch, mb: np.ndarray, config: PPO
         return None, kl
     newlogprob, entropy, newvalue, new_all = agent.evaluate_full(
         batch.rollout.flat_obs(mb), batch.actions[mb], batch.rollout.flat_samples(mb))
-    if batch.old_all is not None and new_all is not None:
+    if batch.old_all is not None:  # the same agent gave them: new_all too
         kl = exact_kl(batch.old_all[mb], new_all)
     advantages = batch.advantages[mb]
     if batch.norm_per_minibatch:
