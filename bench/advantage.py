@@ -1,7 +1,7 @@
 """Does PPO's advantage point at better actions? The learning signal, checked against the oracle.
 
 Plays the zero-shot policy of the bundled model (sampling, as PPO's rollouts do), labels
-every step with the oracle's optimal actions (``bench/capacity.py``'s ``best_actions``)
+every step with the oracle's optimal actions (:func:`vlmagent.pretrain.oracle.best_actions`)
 and computes the advantages PPO would use: the discounted Monte Carlo return minus a
 baseline (see :func:`signal`), for several discounts. Printed per (gamma, baseline): the
 mean advantage of optimal and of other actions with a Welch t, and r^2, the share of the
@@ -23,13 +23,8 @@ import io
 import json
 import os
 import platform
-import sys
-from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from capacity import best_actions  # noqa: E402  (a sibling bench script)
 
 
 def oracle_distance(env) -> int:
@@ -53,6 +48,7 @@ def play(agent, env_name: str, steps: int, seed: int, num_envs: int = 8) -> list
 
     from vlmagent.envs import make_env
     from vlmagent.episodes import play_episodes, sampling
+    from vlmagent.pretrain.oracle import best_actions
 
     envs = [make_env(env_name) for _ in range(num_envs)]
     rng = torch.Generator().manual_seed(seed)

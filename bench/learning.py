@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
 import io
 import json
 import os
@@ -48,36 +47,17 @@ import numpy as np
 ENVS = ("frozenlake", "fetch", "gotoredballgrey")
 
 
-def _parse_value(text: str) -> Any:
-    low = text.lower()
-    if low in ("true", "false"):
-        return low == "true"
-    if low in ("none", "null"):
-        return None
-    for cast in (int, float):
-        with contextlib.suppress(ValueError):
-            return cast(text)
-    return text
-
-
 def split_settings(pairs: list[str]) -> tuple[dict[str, Any], dict[str, Any]]:
-    """``NAME=VALUE`` pairs -> (PPO overrides, VLM options)."""
+    """``NAME=VALUE`` pairs -> (PPO overrides, VLM options), each cast to its field's type."""
     from vlmagent.agents.vlm import VLMConfig
+    from vlmagent.errors import VlmAgentError
     from vlmagent.ppo.config import PPOConfig
+    from vlmagent.settings import assignments
 
-    ppo_names = {f.name for f in dataclasses.fields(PPOConfig)}
-    vlm_names = {f.name for f in dataclasses.fields(VLMConfig)}
-    ppo, vlm = {}, {}
-    for pair in pairs:
-        name, sep, value = pair.partition("=")
-        if not sep:
-            sys.exit(f"--set wants NAME=VALUE, got {pair!r}")
-        if name in ppo_names:
-            ppo[name] = _parse_value(value)
-        elif name in vlm_names:
-            vlm[name] = _parse_value(value)
-        else:
-            sys.exit(f"--set {name}: not a PPOConfig or VLMConfig field")
+    try:
+        ppo, vlm = assignments(pairs, PPOConfig, VLMConfig)
+    except VlmAgentError as err:
+        sys.exit(str(err))
     return ppo, vlm
 
 

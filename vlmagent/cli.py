@@ -476,7 +476,7 @@ def _run_training(run: Callable[[Any], Any], json_: bool) -> Any:
     progress = Progress(
         *_progress_columns(TextColumn(
             "{task.fields[sps]} steps/s  return {task.fields[ret]}  success {task.fields[succ]}"
-            "{task.fields[invalid]}"
+            "{task.fields[moved]}{task.fields[invalid]}"
         )),
         console=_console(),
     )
@@ -489,7 +489,7 @@ def _run_training(run: Callable[[Any], Any], json_: bool) -> Any:
         if not task:
             progress.start()
             task.append(progress.add_task("training", total=m["total_steps"], sps="-",
-                                          ret="-", succ="-", invalid=""))
+                                          ret="-", succ="-", moved="", invalid=""))
         progress.update(
             task[0],
             completed=m["global_step"],
@@ -498,6 +498,9 @@ def _run_training(run: Callable[[Any], Any], json_: bool) -> Any:
             sps=fmt(m.get("sps"), ".0f"),
             ret=fmt(m.get("mean_return"), ".3f"),
             succ=fmt(m.get("success_rate"), ".0%"),
+            # How far the policy moved from its start on the probe states, and its entropy.
+            moved="" if m.get("probe_kl") is None
+            else f"  moved {m['probe_kl']:.3f}  entropy {m['probe_entropy']:.2f}",
             # A generating policy's share of invalid steps in the last rollout.
             invalid="" if m.get("invalid_share") is None
             else f"  invalid {m['invalid_share']:.0%}",

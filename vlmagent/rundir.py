@@ -7,6 +7,7 @@ A training run (``vlmagent train``)::
       metrics.jsonl        one line per PPO update
       eval.jsonl           one line per periodic evaluation (--eval-every)
       heldout.json         the final policy against the starting one (closing report)
+      probe.json           the starting policy on the probe states (:mod:`vlmagent.ppo.probe`)
       tensorboard/         with --tensorboard
       .lock                held by the one process that writes the run
       checkpoints/step-N/  periodic checkpoints (:mod:`vlmagent.checkpoint`)
@@ -32,6 +33,7 @@ CONFIG = "config.json"
 METRICS = "metrics.jsonl"
 EVALS = "eval.jsonl"
 HELDOUT = "heldout.json"
+PROBE = "probe.json"
 RESULT = "result.json"
 """The one file of an evaluation folder (``zeroshot``, ``eval``)."""
 _TENSORBOARD = "tensorboard"
@@ -69,6 +71,10 @@ class RunDir:
     @property
     def heldout(self) -> Path:
         return self.root / HELDOUT
+
+    @property
+    def probe(self) -> Path:
+        return self.root / PROBE
 
     @property
     def tensorboard(self) -> Path:

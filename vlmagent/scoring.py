@@ -173,6 +173,10 @@ class ScoreOutput:
     num_tokens: torch.Tensor
     #: (B,) the states' :class:`LowerState` when the scorer keeps them (else None).
     lower: list[LowerState] | None = None
+    #: (B, H) fp32 hidden state of the shared prefix's last token, the one every action's
+    #: first token is predicted from (the end of the action template): what the model
+    #: makes of the state where it chooses (the policy head's input, ``--policy-head``).
+    choice_hidden: torch.Tensor | None = None
 
 
 @dataclass
@@ -669,7 +673,7 @@ class ActionScorer:
 
     def _score_full(self, enc: EncodedStates) -> ScoreOutput:
         dev = self._device
-        rows, values = [], []
+        rows, values, choices = [], [], []
         for b in range(enc.batch_size):
             row = []
             for a in range(enc.num_actions):
@@ -690,8 +694,11 @@ class ActionScorer:
                 if a == 0:
                     values.append(_value_features(hidden[None], [enc.value_pos[b]],
                                                   self.value_input)[0])
+                    choices.append(hidden[shared_prefix_length(enc, b) - 1])
             rows.append(torch.stack(row))
-        return self._finish(torch.stack(rows), enc, torch.stack(values))
+        out = self._finish(torch.stack(rows), enc, torch.stack(values))
+        out.choice_hidden = torch.stack(choices).float()
+        return out
 
     def _extra_single(self, enc: EncodedStates, b: int, a: int) -> dict[str, Any]:
         if self.cross_attention is not None:
@@ -710,6 +717,8 @@ class ActionScorer:
         sums = torch.zeros(b_count * a_count, device=dev, dtype=lp.dtype).index_add(0, trow, lp)
         out = self._finish(sums.view(b_count, a_count), enc, value_h)
         out.lower = lower
+        last = torch.tensor([p - 1 for p in packed.plen], device=dev)
+        out.choice_hidden = hidden[torch.arange(b_count, device=dev), last].float()
         return out
 
     def _prefix_hidden(self, enc: EncodedStates) -> tuple[torch.Tensor, _Packed,

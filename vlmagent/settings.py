@@ -251,3 +251,41 @@ def with_options(*groups: OptionGroup) -> Callable[[F], F]:
         return wrapper  # type: ignore[return-value]
 
     return decorate
+
+
+def assignments(pairs: list[str], *classes: type) -> list[dict[str, Any]]:
+    """``NAME=VALUE`` strings (the benches' ``--set``) -> one dict of settings per config
+    dataclass in ``classes``, each value cast to its field's type (``lora_layers=0`` is the
+    int 0, ``detach_value=false`` the bool False). An unknown name, a pair without ``=`` or
+    a value of the wrong type is a one-line :class:`~vlmagent.errors.VlmAgentError`."""
+    from vlmagent.errors import VlmAgentError
+
+    hints = [typing.get_type_hints(cls) for cls in classes]
+    names = [{f.name for f in dataclasses.fields(cls)} for cls in classes]
+    out: list[dict[str, Any]] = [{} for _ in classes]
+    for pair in pairs:
+        name, sep, text = pair.partition("=")
+        if not sep:
+            raise VlmAgentError(f"--set wants NAME=VALUE, not {pair!r}")
+        owner = next((i for i, known in enumerate(names) if name in known), None)
+        if owner is None:
+            known = ", ".join(c.__name__ for c in classes)
+            raise VlmAgentError(f"--set {name}: not a field of {known}")
+        hint = hints[owner][name]
+        kind = _base_type(hint)
+        optional = kind is not hint  # ``float | None``
+        try:
+            if optional and text.lower() in ("none", "null"):
+                value: Any = None
+            elif kind is bool:
+                if text.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(text)
+                value = text.lower() in ("true", "1")
+            elif kind in (int, float):
+                value = kind(text)
+            else:
+                value = text
+        except ValueError:
+            raise VlmAgentError(f"--set {name}={text}: not a {kind.__name__}") from None
+        out[owner][name] = value
+    return out

@@ -69,6 +69,17 @@ class VLMConfig:
     detach_value: bool = False
     """Train the value head on a detached hidden state, so the value loss does not move
     the LoRA adapters (only the policy loss does)."""
+    policy_head: bool = False
+    """A residual policy head: an MLP on the hidden state where the actions are predicted
+    (the end of the action template) adds a logit per action to Eq. 1. Its last layer
+    starts at zero, so the untrained policy is the zero-shot one; it lets PPO move the
+    policy per state where the adapters alone move it little."""
+    policy_mix: float = 0.0
+    """With ``--policy-head``: the share of the policy that is the head's own softmax,
+    ``(1 - mix) softmax(Eq. 1 + head) + mix softmax(head)``. Above 0 every action keeps a
+    probability of at least ``mix / A`` from the start and the head learns actions whose
+    Eq. 1 score makes them all but impossible (a wrong prior, e.g. action texts the model
+    never saw); the starting policy is then no longer exactly the zero-shot one."""
     policy: str = "score"
     """``score``: the softmax over each action's log-likelihood (Eq. 1, the paper's);
     ``generate``: the model writes ``<think>...</think><answer>ACTION</answer>`` and the
@@ -100,6 +111,13 @@ class VLMConfig:
             raise VlmAgentError(f"lora_dropout must be in [0, 1), not {self.lora_dropout}")
         if int(self.lora_layers) < 0:
             raise VlmAgentError(f"lora_layers must not be negative, not {self.lora_layers}")
+        if not 0 <= float(self.policy_mix) < 1:
+            raise VlmAgentError(f"policy_mix must be in [0, 1), not {self.policy_mix}")
+        if float(self.policy_mix) > 0 and not self.policy_head:
+            raise VlmAgentError("policy_mix needs the policy head (--policy-head)")
+        if self.policy_head and self.policy == "generate":
+            raise VlmAgentError("the policy head scores a fixed action set: it does not go "
+                                "with --policy generate")
         if self.policy not in POLICIES:
             raise VlmAgentError(f"unknown policy {self.policy!r}; choose {', '.join(POLICIES)}")
         if not math.isfinite(float(self.temperature)) or self.temperature <= 0:

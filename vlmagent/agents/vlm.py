@@ -16,8 +16,10 @@ logits, and the value head's estimate. Departures from a textbook actor-critic:
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
+import math
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import asdict
@@ -84,6 +86,44 @@ class ValueHead(nn.Module):
         return self.net(h.float()).squeeze(-1)
 
 
+#: Width of :class:`PolicyHead`'s hidden layer.
+POLICY_HEAD_WIDTH = 256
+POLICY_HEAD_FILE = "policy_head.safetensors"
+
+
+def policy_head_parameters(hidden: int, num_actions: int) -> int:
+    """Parameter count of :class:`PolicyHead` (without building it)."""
+    return hidden * POLICY_HEAD_WIDTH + POLICY_HEAD_WIDTH + (POLICY_HEAD_WIDTH + 1) * num_actions
+
+
+class PolicyHead(nn.Module):
+    """hidden -> 256 -> one logit per action, fp32; the last layer starts at zero, so the
+    head adds nothing until it is trained (the untrained policy is the zero-shot one)."""
+
+    def __init__(self, hidden: int, num_actions: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(hidden, POLICY_HEAD_WIDTH), nn.Tanh(),
+                                 nn.Linear(POLICY_HEAD_WIDTH, num_actions))
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        return self.net(h.float())
+
+
+def mixed_logits(scores: torch.Tensor, head: torch.Tensor, mix: float) -> torch.Tensor:
+    """The policy's logits (B, A) from the Eq. 1 scores and the head's logits (both (B, A)):
+    ``scores + head`` (mix 0), else the log of the mixture
+    ``(1 - mix) softmax(scores + head) + mix softmax(head)``: the head's own softmax keeps
+    every action's probability at least ``mix / A`` at the start and gets the gradient of
+    actions the scores make all but impossible (a prior that is wrong)."""
+    residual = scores + head
+    if mix == 0:
+        return residual
+    return torch.logaddexp(math.log1p(-mix) + residual.log_softmax(-1),
+                           math.log(mix) + head.log_softmax(-1))
+
+
 class VLMAgent(Agent):
     """A VLM with LoRA adapters and a value head, behind the one agent interface."""
 
@@ -121,7 +161,12 @@ class VLMAgent(Agent):
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             self.value_head = ValueHead(self.scorer.value_size)
+            self.policy_head = (PolicyHead(self.scorer.hidden_size, len(self.action_names))
+                                if cfg.policy_head else None)
         self.value_head.to(loaded.device)
+        if self.policy_head is not None:
+            self.policy_head.to(loaded.device)
+        self._head_on = True
         self.peft_model.eval()
         self._encodings: OrderedDict[bytes, EncodedStates] = OrderedDict()
         self.encode_cache_size = ENCODE_CACHE_SIZE
@@ -236,19 +281,33 @@ class VLMAgent(Agent):
     def policy(self, obs: Obs) -> tuple[torch.Tensor, torch.Tensor]:
         out = self._score(obs)
         # fp32 logits like every other agent (the scores themselves are float64).
+        logits = out.log_likelihoods.float()
+        if self.policy_head is not None and self._head_on:
+            logits = mixed_logits(logits, self.policy_head(out.choice_hidden),
+                                  float(self.cfg.policy_mix))
         hidden = out.value_hidden.detach() if self.cfg.detach_value else out.value_hidden
-        return out.log_likelihoods.float(), self.value_head(hidden)
+        return logits, self.value_head(hidden)
 
+    @contextlib.contextmanager
     def starting_policy(self) -> Any:
-        """The zero-shot policy: the adapters disabled (they start at zero, ``B = 0``)."""
-        return self.peft_model.disable_adapter()
+        """The zero-shot policy: the adapters disabled (they start at zero, ``B = 0``) and
+        no policy head (nor its mixture)."""
+        self._head_on = False
+        try:
+            with self.peft_model.disable_adapter():
+                yield
+        finally:
+            self._head_on = True
 
     # ------------------------------------------------------------------ training
     def trainable_groups(self) -> dict[str, list[nn.Parameter]]:
         from vlmagent.models.lora import lora_parameters
 
-        return {"policy": lora_parameters(self.peft_model),
-                "value": list(self.value_head.parameters())}
+        groups = {"policy": lora_parameters(self.peft_model)}
+        if self.policy_head is not None:
+            groups["head"] = list(self.policy_head.parameters())
+        groups["value"] = list(self.value_head.parameters())
+        return groups
 
     def save_weights(self, directory: Path) -> None:
         """peft adapter (``adapter_config.json`` + ``adapter_model.safetensors``) and
@@ -262,6 +321,10 @@ class VLMAgent(Agent):
         save_adapter(self.peft_model, directory)
         state = {k: v.detach().cpu().contiguous() for k, v in self.value_head.state_dict().items()}
         save_file(state, str(directory / VALUE_HEAD_FILE))
+        if self.policy_head is not None:
+            state = {k: v.detach().cpu().contiguous()
+                     for k, v in self.policy_head.state_dict().items()}
+            save_file(state, str(directory / POLICY_HEAD_FILE))
 
     def load_weights(self, directory: Path) -> None:
         from safetensors.torch import load_file
@@ -274,6 +337,12 @@ class VLMAgent(Agent):
         if not path.is_file():
             raise VlmAgentError(f"no value head in {directory} ({VALUE_HEAD_FILE} missing)")
         self.value_head.load_state_dict(load_file(str(path), device=str(self.device)))
+        if self.policy_head is not None:
+            path = directory / POLICY_HEAD_FILE
+            if not path.is_file():
+                raise VlmAgentError(f"no policy head in {directory} ({POLICY_HEAD_FILE} "
+                                    "missing)")
+            self.policy_head.load_state_dict(load_file(str(path), device=str(self.device)))
 
     def describe(self) -> dict[str, Any]:
         """Each setting once, under ``config`` (what :meth:`from_description` rebuilds

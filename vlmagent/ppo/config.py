@@ -200,7 +200,7 @@ class OptimizerSettings(_Checked):
     max_grad_norm: float = 0.5
     """Global gradient-norm clip over all trained parameters."""
     clip_per_group: bool = False
-    """Clip the gradient norm of each optimizer group ("policy", "value") separately
+    """Clip the gradient norm of each optimizer group ("policy", "head", "value") separately
     instead of globally, so the value head's gradient cannot shrink the policy's step."""
     target_kl: float | None = None
     """Stop the epochs of an update early once the mean approx KL exceeds this."""
@@ -208,6 +208,8 @@ class OptimizerSettings(_Checked):
     """Learning rate of the "policy" group (LoRA adapters / CNN trunk and actor)."""
     value_lr: float = 1e-4
     """Learning rate of the "value" group (value head / critic)."""
+    head_lr: float = 1e-3
+    """Learning rate of the "head" group (the VLM's policy head, ``--policy-head``)."""
     adam_eps: float = 1e-5
     """Adam epsilon (CleanRL's 1e-5, not PyTorch's 1e-8)."""
     anneal_lr: bool = True
@@ -215,7 +217,7 @@ class OptimizerSettings(_Checked):
 
     def _check(self) -> None:
         self._at_least_one("update_epochs", "num_minibatches", "grad_accum")
-        self._positive("lr", "value_lr", "max_grad_norm")
+        self._positive("lr", "value_lr", "head_lr", "max_grad_norm")
 
 
 @section("evaluation")
@@ -227,6 +229,9 @@ class EvalSettings(_Checked):
     """Evaluate every this many steps on held-out seeds (0: never)."""
     eval_episodes: int = 10
     """Episodes per periodic evaluation."""
+    probe_states: int = 32
+    """Held-out states on which every update measures how far the policy has moved from
+    its start (``probe_kl``, exact) and its entropy (``probe_entropy``); 0: none."""
     eval_seed: int = 0
     """Seed of the periodic evaluations; ``vlmagent.evaluate`` derives held-out env seeds
     from it, disjoint from the training seeds."""

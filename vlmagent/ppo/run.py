@@ -19,6 +19,7 @@ from vlmagent.agents.base import Agent
 from vlmagent.errors import VlmAgentError
 from vlmagent.ppo.config import PPOConfig
 from vlmagent.ppo.distributed import broadcast_parameters, gather, sum_over_processes
+from vlmagent.ppo.probe import PolicyProbe
 from vlmagent.ppo.rollout import EnvRunner, EpisodeRunner
 from vlmagent.ppo.runio import STATE_VERSION, Checkpoints, RunWriter
 from vlmagent.rundir import RunDir
@@ -42,6 +43,8 @@ TB_TAGS = {
     "kl": "losses/kl",
     "grad_norm": "losses/grad_norm",
     "invalid_share": "charts/invalid_share",
+    "probe_kl": "charts/probe_kl",
+    "probe_entropy": "charts/probe_entropy",
 }
 
 
@@ -69,6 +72,8 @@ class Run:
     checkpoints: Checkpoints
     saved_step: int | None
     """The global step of the newest checkpoint this run can go back to."""
+    probe: PolicyProbe | None = None
+    """The main process's probe of how far the policy moved (``probe_states``)."""
 
     @property
     def rank(self) -> int:
@@ -172,9 +177,13 @@ def open_run(agent: Agent, env_name: str, config: PPOConfig, run_dir: RunDir, *,
                        tensorboard=tensorboard, tb_tags=TB_TAGS, enabled=acc.is_main_process)
     checkpoints = Checkpoints(agent, {"env": env_name, "env_options": env_options,
                                       "world_size": world}, world)
+    probe = None
+    if acc.is_main_process:
+        probe = PolicyProbe.open(agent, env_name, env_options, config.probe_states, run_dir,
+                                 fresh=counters["global_step"] == 0)
     return Run(agent, env_name, env_options, config, run_dir, acc, optimizer, scheduler, params,
                runner, perm_rng, counters, num_updates, writer, checkpoints,
-               counters["global_step"] if resume_state is not None else None)
+               counters["global_step"] if resume_state is not None else None, probe)
 
 
 def _optimizer(agent: Agent, config: PPOConfig, num_updates: int | None, device: Any,
@@ -187,7 +196,7 @@ def _optimizer(agent: Agent, config: PPOConfig, num_updates: int | None, device:
     if agent.device != device:
         agent.to(device)
     agent.train()
-    lrs = {"policy": config.lr, "value": config.value_lr}
+    lrs = {"policy": config.lr, "head": config.head_lr, "value": config.value_lr}
     groups = agent.trainable_groups()
     if not config.estimator.needs_critic:
         groups = {k: v for k, v in groups.items() if k != "value"}

@@ -17,9 +17,10 @@ Deviations from vanilla PPO (and from CleanRL):
    done; that step (action ignored, reward 0) is not a transition and is excluded from
    every loss, from advantage normalization and from explained variance. Minibatches
    are drawn from the real transitions only, so their sizes can differ by a few samples.
-3. **Two learning rates**: the agent's "policy" group (LoRA adapters, CNN trunk+actor)
-   and its "value" group (value head, critic) are separate Adam parameter groups, both
-   annealed linearly when ``anneal_lr``.
+3. **Separate learning rates**: the agent's "policy" group (LoRA adapters, CNN
+   trunk+actor), its "head" group (the VLM's ``--policy-head``, ``head_lr``) and its
+   "value" group (value head, critic) are separate Adam parameter groups, all annealed
+   linearly when ``anneal_lr``.
 4. **Gradient accumulation** as Accelerate does it (the paper's code): the gradients of
    ``grad_accum`` consecutive minibatches are averaged (each minibatch loss divided by
    the group's size) before one optimizer step, so an epoch takes
@@ -226,11 +227,13 @@ def _update(run: Run, clock: tuple[float, int]) -> dict[str, Any]:
             "--max-grad-norm"
         ) from None
     episodes = run.advance(taken, episodes)
+    probe = run.probe.measure(run.agent) if run.probe is not None else {}
     elapsed = max(time.time() - clock[0], 1e-9)
     metrics = json_safe({
         **run.counters,
         **_episode_stats(episodes),
         **losses,
+        **probe,
         "lr": lr_now,
         "value_lr": value_lr_now if run.config.estimator.needs_critic else None,
         "sps": int((run.counters["global_step"] - clock[1]) / elapsed),

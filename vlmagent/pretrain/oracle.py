@@ -1,4 +1,5 @@
-"""Optimal-action oracles: FrozenLake and MiniGrid/BabyAI under the paper's macro actions.
+"""Optimal-action oracles: FrozenLake, and MiniGrid/BabyAI under the paper's macro actions
+or MiniGrid's native ones.
 
 They label the pretraining corpus, so "optimal" means optimal for the action set the
 agent really has, not for the env's native one:
@@ -13,6 +14,8 @@ agent really has, not for the env's native one:
   checks its GoTo goal after every native step, so a macro's turn alone can succeed.
   Forward enters only free or overlappable cells; lava and (for other tasks than
   ``reach``) the goal square end the episode, so a macro that enters them is never chosen.
+  With ``plans=NATIVE_PLANS`` every edge is one native action instead (``--actions
+  native``: drop, toggle and done change nothing here and are never optimal).
 
 Tasks (``task`` argument):
 
@@ -36,7 +39,7 @@ import numpy as np
 
 from vlmagent.envs.describe import frozenlake_rows
 from vlmagent.envs.frozenlake import FROZENLAKE_ACTIONS, FROZENLAKE_MOVES
-from vlmagent.envs.wrappers import MACRO_ACTIONS
+from vlmagent.envs.wrappers import MACRO_ACTIONS, NATIVE_MINIGRID_ACTIONS
 
 # ---------------------------------------------------------------------------- FrozenLake
 
@@ -108,6 +111,9 @@ def frozenlake_trap_moves(desc: Any, row: int, col: int) -> list[int]:
 MACRO_NAMES: tuple[str, ...] = tuple(MACRO_ACTIONS)
 #: Native sub-steps of each macro (0 left, 1 right, 2 forward, 3 pick up).
 MACRO_PLANS: tuple[tuple[int, ...], ...] = tuple(MACRO_ACTIONS.values())
+#: MiniGrid's native actions as one-step plans, in their order (drop, toggle and done
+#: change nothing the oracle models: empty plans).
+NATIVE_PLANS: tuple[tuple[int, ...], ...] = ((0,), (1,), (2,), (3,), (), (), ())
 PICKUP = MACRO_NAMES.index("pick up")
 #: The macros that move or turn the agent (everything but ``pick up``).
 MOVE_MACROS: tuple[int, ...] = tuple(i for i in range(len(MACRO_NAMES)) if i != PICKUP)
@@ -161,9 +167,23 @@ def simulate_macro(
     ``task=None`` simulates movement only (no success test); ``pick up`` is then a no-op.
     ``"moved"`` also covers a macro that changed nothing (a bump).
     """
+    return simulate_plan(kinds, state, MACRO_PLANS[macro], targets, task)
+
+
+def simulate_plan(
+    kinds: np.ndarray,
+    state: State,
+    plan: tuple[int, ...],
+    targets: frozenset[tuple[int, int]] = frozenset(),
+    task: str | None = None,
+) -> tuple[str, State]:
+    """Run the native sub-steps ``plan`` (0 left, 1 right, 2 forward, 3 pick up) from
+    ``state``; the result as :func:`simulate_macro`'s."""
     x, y, d = state
     height, width = kinds.shape
-    for sub in MACRO_PLANS[macro]:
+    if not plan and task == "goto" and front_pos(x, y, d) in targets:
+        return "success", state  # BabyAI checks after every step, a no-op one too
+    for sub in plan:
         if sub == 0:
             d = (d - 1) % 4
         elif sub == 1:
@@ -202,6 +222,7 @@ def minigrid_best_actions(
     agent_dir: int,
     target_pos: Any,
     task: str,
+    plans: tuple[tuple[int, ...], ...] = MACRO_PLANS,
 ) -> list[int]:
     """Every first macro of a shortest macro sequence that completes ``task``, in macro order.
 
@@ -212,23 +233,29 @@ def minigrid_best_actions(
             and Fetch where several objects can match the mission).
         task: ``goto``, ``pickup`` or ``reach`` (see the module docstring).
 
-    Returns indices into :data:`MACRO_NAMES`; empty when no sequence succeeds.
+        plans: the action set (:data:`MACRO_PLANS`, or :data:`NATIVE_PLANS` for MiniGrid's
+            native actions).
+
+    Returns indices into the action set (:data:`MACRO_NAMES` by default); empty when no
+    sequence succeeds.
     """
-    return _search(grid, agent_pos, agent_dir, target_pos, task)[1]
+    return _search(grid, agent_pos, agent_dir, target_pos, task, plans)[1]
 
 
 def minigrid_distance(
-    grid: Any, agent_pos: Iterable[int], agent_dir: int, target_pos: Any, task: str
+    grid: Any, agent_pos: Iterable[int], agent_dir: int, target_pos: Any, task: str,
+    plans: tuple[tuple[int, ...], ...] = MACRO_PLANS,
 ) -> int:
     """Macros in the shortest sequence that completes ``task`` (the last one included), or -1.
 
     Arguments as :func:`minigrid_best_actions`.
     """
-    return _search(grid, agent_pos, agent_dir, target_pos, task)[0]
+    return _search(grid, agent_pos, agent_dir, target_pos, task, plans)[0]
 
 
 def _search(
-    grid: Any, agent_pos: Iterable[int], agent_dir: int, target_pos: Any, task: str
+    grid: Any, agent_pos: Iterable[int], agent_dir: int, target_pos: Any, task: str,
+    plans: tuple[tuple[int, ...], ...] = MACRO_PLANS,
 ) -> tuple[int, list[int]]:
     if task not in TASKS:
         raise ValueError(f"task must be one of {TASKS}, not {task!r}")
@@ -245,8 +272,8 @@ def _search(
         winners: set[int] = set()
         layer: dict[State, set[int]] = {}
         for s in frontier:
-            for m in range(len(MACRO_PLANS)):
-                outcome, s2 = simulate_macro(kinds, s, m, targets, task)
+            for m, plan in enumerate(plans):
+                outcome, s2 = simulate_plan(kinds, s, plan, targets, task)
                 firsts = {m} if s == start else first[s]
                 if outcome == "success":
                     winners |= firsts
@@ -303,3 +330,17 @@ def env_task(env: Any) -> tuple[str, list[tuple[int, int]]]:
         return "reach", goals
     raise ValueError(f"no oracle for mission {env.mission!r}")
 
+
+
+def best_actions(env: Any) -> list[int]:
+    """The oracle's optimal actions in a vlmagent env's current state, as indices into the
+    env's action names (FrozenLake's four moves, the paper's macros or MiniGrid's native
+    actions); empty where none succeeds."""
+    u = env.unwrapped
+    if hasattr(u, "desc") and hasattr(u, "s"):  # FrozenLake
+        row, col = divmod(int(u.s), u.desc.shape[1])
+        return frozenlake_best_actions(u.desc, row, col)
+    names = tuple(env.get_wrapper_attr("action_names"))
+    plans = NATIVE_PLANS if names == NATIVE_MINIGRID_ACTIONS else MACRO_PLANS
+    task, targets = env_task(u)
+    return minigrid_best_actions(u.grid, u.agent_pos, u.agent_dir, targets, task, plans)

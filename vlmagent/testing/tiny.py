@@ -220,9 +220,28 @@ def image_specials(family: str) -> list[str]:
 #: word). ``phrases``: chunks end at newlines and punctuation (``.,:!?``), a number is a
 #: chunk of its own (with its leading space), and a chunk starts before `` a `` / `` an ``,
 #: so merges may cross spaces inside a phrase: `` a yellow ball``, `` 2``,
-#: `` steps behind me to the right``. One object phrase is then one token, the same in
-#: the mission and in the ``I see:`` list, and a state prompt has about half the tokens.
-TOKENIZER_SPLITS = ("words", "phrases")
+#: `` steps behind me to the right``. A state prompt has about half the tokens of
+#: ``words``, but what must be compared across the prompt is hidden inside phrase tokens
+#: (the mission `` go to the red ball`` and the object `` a red ball`` share no token, and
+#: the action template merges with the action: `` the next best action would be to move
+#: left`` is one token); a model pretrained on it generalizes cloned labels far less
+#: (README, "Why the policy could not be moved"). ``concepts`` (the bundled model's):
+#: ``phrases``, except that every :data:`CONCEPT_WORDS` word (a color, an object, a
+#: direction, an action word) is a token of its own, so the function words between them
+#: merge (`` of me to the``, `` the next best action would be to``) while what the policy
+#: compares stays one shared token: `` red`` `` ball`` in the mission and in the list,
+#: `` left`` in "to my left" and in "move left"; an action always starts a token.
+TOKENIZER_SPLITS = ("words", "phrases", "concepts")
+
+#: The words :data:`TOKENIZER_SPLITS`' ``concepts`` keeps as tokens of their own: MiniGrid's
+#: colors and objects, FrozenLake's cells, egocentric and compass directions, and the
+#: words of the paper's macro actions and MiniGrid's native ones.
+CONCEPT_WORDS = (
+    "red", "green", "blue", "purple", "yellow", "grey",
+    "key", "ball", "box", "door", "wall", "goal", "trap", "lava",
+    "left", "right", "ahead", "behind", "forward", "back", "north", "south", "east", "west",
+    "move", "pick up", "drop", "toggle", "done", "turn", "nothing", "carrying",
+)
 
 
 def _pre_tokenizer(split: str):
@@ -235,6 +254,14 @@ def _pre_tokenizer(split: str):
             pre_tokenizers.Split(Regex(r"\n|[.,:!?]"), "isolated"),
             pre_tokenizers.Split(Regex(r" ?[0-9]+"), "isolated"),
             pre_tokenizers.Split(Regex(r" (?=(?:a|an) )"), "merged_with_next"),
+            pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False),
+        ])
+    if split == "concepts":
+        words = "|".join(CONCEPT_WORDS)
+        return pre_tokenizers.Sequence([
+            pre_tokenizers.Split(Regex(r"\n|[.,:!?]"), "isolated"),
+            pre_tokenizers.Split(Regex(r" ?[0-9]+"), "isolated"),
+            pre_tokenizers.Split(Regex(rf" ?\b(?:{words})\b"), "isolated"),
             pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False),
         ])
     raise VlmAgentError(f"unknown tokenizer split {split!r}; choose {', '.join(TOKENIZER_SPLITS)}")
