@@ -61,6 +61,11 @@ def split_settings(pairs: list[str]) -> tuple[dict[str, Any], dict[str, Any]]:
     return ppo, vlm
 
 
+def env_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The env options of ``--actions`` (none: each env's default action set)."""
+    return {} if args.actions is None else {"actions": args.actions}
+
+
 def run_env(env: str, seeds: list[int], args: argparse.Namespace, ppo: dict[str, Any],
             vlm: dict[str, Any], out: Path) -> dict[str, Any]:
     from vlmagent import runs
@@ -81,7 +86,7 @@ def run_env(env: str, seeds: list[int], args: argparse.Namespace, ppo: dict[str,
         run_dir = out / env / f"seed{seed}"
         t0 = time.perf_counter()
         with contextlib.redirect_stdout(io.StringIO()):  # BabyAI's "Sampling rejected"
-            runs.start_training("vlm", env, config, run_dir, env_options={},
+            runs.start_training("vlm", env, config, run_dir, env_options=env_options(args),
                                 agent_options=runs.agent_options("vlm", "default", vlm))
         train_s += time.perf_counter() - t0
         lines = RunDir(run_dir).metrics.read_text().splitlines()
@@ -89,7 +94,8 @@ def run_env(env: str, seeds: list[int], args: argparse.Namespace, ppo: dict[str,
         agent, _ = runs.load_for_eval(RunDir(run_dir).final)
         t1 = time.perf_counter()
         with contextlib.redirect_stdout(io.StringIO()):
-            held = final_vs_start(agent, env, episodes=args.episodes, seed=seed)
+            held = final_vs_start(agent, env, episodes=args.episodes, seed=seed,
+                                      env_options=env_options(args))
         # Result files that `vlmagent compare OUT` pairs into the findings (Q3 here).
         from vlmagent.fileio import write_json_atomic
 
@@ -151,7 +157,7 @@ def run_curve(env: str, seeds: list[int], budgets: list[int], args: argparse.Nam
                 if run.is_run:
                     runs.continue_training(run_dir)
                 else:
-                    runs.start_training("vlm", env, config, run_dir, env_options={},
+                    runs.start_training("vlm", env, config, run_dir, env_options=env_options(args),
                                         agent_options=runs.agent_options("vlm", "default", vlm))
         lines = [json.loads(x) for x in run.metrics.read_text().splitlines()]
         elapsed, offset, last = {}, 0.0, 0.0
@@ -167,7 +173,8 @@ def run_curve(env: str, seeds: list[int], budgets: list[int], args: argparse.Nam
             step, path = next((s_, p) for s_, p in ckpts if s_ >= b)
             agent, _ = runs.load_for_eval(path)
             with contextlib.redirect_stdout(io.StringIO()):
-                held = final_vs_start(agent, env, episodes=args.episodes, seed=seed)
+                held = final_vs_start(agent, env, episodes=args.episodes, seed=seed,
+                                      env_options=env_options(args))
             pooled[b][0].extend(held.final.returns)
             pooled[b][1].extend(held.baseline.returns)
             minutes[b].append(elapsed.get(step, float("nan")) / 60)
@@ -233,6 +240,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", action="append", choices=ENVS, help="env (repeatable)")
     parser.add_argument("--seeds", default="1,2,3", help="comma-separated training seeds")
+    parser.add_argument("--actions", default=None, help="MiniGrid envs: macro (default) or "
+                        "native")
     parser.add_argument("--episodes", type=int, default=100, help="eval episodes per seed")
     parser.add_argument("--total-steps", type=int, default=0, help="0: the preset's")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")

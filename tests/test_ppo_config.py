@@ -92,8 +92,9 @@ FLAT_KEYS = {
     "clip_coef", "clip_vloss", "ent_coef", "vf_coef", "kl_coef", "max_kl", "norm_adv",
     "norm_adv_scope",
     "update_epochs", "num_minibatches", "grad_accum", "max_grad_norm", "clip_per_group",
-    "target_kl", "lr", "value_lr", "adam_eps", "anneal_lr",
-    "eval_every", "eval_episodes", "eval_seed", "eval_greedy", "final_eval_episodes",
+    "target_kl", "lr", "value_lr", "head_lr", "adam_eps", "anneal_lr",
+    "eval_every", "eval_episodes", "probe_states", "eval_seed", "eval_greedy",
+    "final_eval_episodes",
     "checkpoint_every",
 }
 SECTIONS = (RolloutSettings, AdvantageSettings, LossSettings, OptimizerSettings, EvalSettings,

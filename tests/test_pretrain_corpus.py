@@ -18,8 +18,10 @@ from vlmagent.envs import ENVS
 from vlmagent.envs.frozenlake import FROZENLAKE_ACTIONS, RandomMapFrozenLake
 from vlmagent.envs.wrappers import MacroActions, quiet_reset
 from vlmagent.errors import VlmAgentError
+from vlmagent.answers import instruction, parse_answer
 from vlmagent.pretrain.corpus import (
     DEFAULT_SOURCE_WEIGHTS,
+    TASK_NAMES,
     CorpusConfig,
     action_label_counts,
     forbidden_reason,
@@ -247,7 +249,7 @@ def test_samples_are_well_formed(corpus) -> None:
     for s in corpus:
         assert s.image.dtype == np.uint8 and s.image.shape == (32, 32, 3)
         assert "<image>" not in s.prompt and s.prompt and s.answer
-    assert set(Counter(s.task for s in corpus)) == {"caption", "spatial", "action", "closer", "trap"}
+    assert set(Counter(s.task for s in corpus)) == set(TASK_NAMES)
     assert Counter(s.task for s in corpus).most_common(1)[0][0] == "action"
     assert generate_corpus(4, seed=0, image_size=48)[0].image.shape == (48, 48, 3)
 
@@ -386,3 +388,64 @@ def test_pickup_missions_are_paraphrased_but_keep_their_object(corpus) -> None:
 def test_corpus_modules_do_not_import_torch() -> None:
     code = "import sys, vlmagent.pretrain.corpus; assert 'torch' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_generate_samples_are_the_generating_prompt_and_a_valid_optimal_answer(corpus) -> None:
+    seen = Counter()
+    for s in corpus:
+        if s.task != "generate":
+            continue
+        names = FROZENLAKE_ACTIONS if s.source.startswith("frozenlake") else MACRO_NAMES
+        assert s.prompt == f"{DEFAULT_STATE_TEMPLATE.format(s.description)} {instruction(names)}"
+        parsed = parse_answer(s.answer, names)
+        assert parsed.valid and names[parsed.action] in s.best_actions
+        thought = re.fullmatch(r"<think>(.*)</think><answer>.*</answer>", s.answer).group(1)
+        things = seen_things(s.description)
+        # Every sentence of the reasoning is read off the description.
+        for sentence in re.findall(r"[^.]+\.", thought):
+            sentence = sentence.strip()
+            if m := re.fullmatch(r"(?:The|A|An) (.+?) is (\d+ steps? [^,]+?)(?:, not .+)?\.",
+                                 sentence):
+                thing, where = m.groups()
+                assert any(t.split(" ", 1)[1] == thing and w == where for t, w in things), sentence
+                seen["located"] += 1
+            else:
+                m = re.fullmatch(r"I don't see the (.+)\.", sentence)
+                assert m is not None, sentence
+                want = [w for w in m.group(1).split() if w != "object"]
+                assert not any(all(w in t.split() for w in want) for t, _ in things), sentence
+                seen["absent"] += 1
+    assert seen["located"] > 50 and seen["absent"] > 0
+
+
+def test_compare_answers_name_the_object_ahead(corpus) -> None:
+    answers = Counter()
+    for s in corpus:
+        if s.task != "compare":
+            continue
+        ahead = [t for t, w in seen_things(s.description) if w == "1 step ahead of me"]
+        assert len(ahead) == 1
+        obj = ahead[0].split(" ", 1)[1]
+        mission = re.search(r"My mission is: (.*)\.\n", s.description).group(1)
+        if s.answer.startswith("Yes"):
+            assert s.answer == f"Yes, the {obj} is 1 step ahead of me."
+            # The mission's object words are all in the one ahead.
+            wanted = re.search(r"\b(?:a|the) ((?:\w+ )?(?:key|ball|box|object))\b", mission)
+            assert all(w in obj.split() for w in wanted.group(1).split() if w != "object")
+        else:
+            assert re.fullmatch(rf"No, an? {obj} is 1 step ahead of me, not the .+\.", s.answer)
+        answers[s.answer.split(",")[0]] += 1
+    assert answers["Yes"] > 10 and answers["No"] > 10
+
+
+def test_value_targets_fall_with_the_distance_to_success(corpus) -> None:
+    for s in corpus:
+        assert (s.value is not None) == (s.task == "action")
+        if s.value is not None:
+            assert 0.0 <= s.value <= 1.0
+    from vlmagent.pretrain.corpus import _Generator
+
+    gen = _Generator(CorpusConfig(value_gamma=0.9, value_rho=0.5), 32)
+    assert gen._value(1, None) == 1.0 and gen._value(3, None) == pytest.approx(0.45 ** 2)
+    assert gen._value(2, 10) == pytest.approx(0.45 * (1 - 0.9 * 2 / 10))
+    assert gen._value(0, None) == 0.0 and gen._value(-1, 64) == 0.0

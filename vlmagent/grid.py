@@ -21,6 +21,7 @@ progress (:class:`GridProgress`).
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -110,15 +111,19 @@ def run_cell(
     env_options: dict[str, Any] | None = None,
     on_update: Callable[[dict[str, Any]], None] | None = None,
     on_episode: Callable[[int, float, int], None] | None = None,
+    ppo_overrides: dict[str, Any] | None = None,
+    vlm_options: dict[str, Any] | None = None,
 ) -> Any:
-    """Make one cell (whatever :meth:`Cell.state` says is missing)."""
+    """Make one cell (whatever :meth:`Cell.state` says is missing). ``ppo_overrides``: PPO
+    settings of the train cells beyond the preset's (e.g. ``checkpoint_every``);
+    ``vlm_options``: VLM settings of the VLM cells beyond the preset's."""
     from vlmagent import runs
 
     env_opts = dict(env_options or {})
     state = cell.state()
     if state == "done":
         return None
-    vlm_opts = {**({"model": model} if model else {}), **cell.policy}
+    vlm_opts = {**(vlm_options or {}), **({"model": model} if model else {}), **cell.policy}
     if cell.trains:
         result = None
         if state == "resume":
@@ -128,7 +133,8 @@ def run_cell(
             if cell.path.exists():  # a run that died before its first checkpoint: start over
                 shutil.rmtree(cell.path)
             config = runs.ppo_config(
-                cell.kind, preset, {"total_steps": total_steps, "seed": cell.seed}
+                cell.kind, preset,
+                {**(ppo_overrides or {}), "total_steps": total_steps, "seed": cell.seed},
             )
             options = {}
             if cell.kind == "vlm":
@@ -153,10 +159,13 @@ def run_cell(
         ).row
     kind = cell.kind
     agent = runs.build_agent(kind, cell.env, env_opts, vlm_opts if kind == "vlm" else {}, cell.seed)
-    return runs.evaluate_to_result(
-        agent, cell.env, cell.path, kind="zeroshot", episodes=episodes, seed=cell.seed,
-        env_options=env_opts, on_episode=on_episode,
-    ).row
+    # Zero-shot is the VLM's starting policy (no adapters, no policy head or its mixture).
+    start = agent.starting_policy() if kind == "vlm" else None
+    with start if start is not None else contextlib.nullcontext():
+        return runs.evaluate_to_result(
+            agent, cell.env, cell.path, kind="zeroshot", episodes=episodes, seed=cell.seed,
+            env_options=env_opts, on_episode=on_episode,
+        ).row
 
 
 class GridProgress(Protocol):
@@ -195,6 +204,8 @@ def run_grid(
     model: str | None = None,
     env_options: dict[str, Any] | None = None,
     progress: GridProgress | None = None,
+    ppo_overrides: dict[str, Any] | None = None,
+    vlm_options: dict[str, Any] | None = None,
 ) -> GridRun:
     """Make every cell of the grid that is not done yet (:func:`plan`, :func:`run_cell`).
 
@@ -220,7 +231,8 @@ def run_grid(
                 progress.advanced(cell, done, episodes)
 
         result = run_cell(cell, total_steps=total_steps, episodes=episodes, model=model,
-                          env_options=env_options, on_update=on_update, on_episode=on_episode)
+                          env_options=env_options, on_update=on_update, on_episode=on_episode,
+                          ppo_overrides=ppo_overrides, vlm_options=vlm_options)
         if getattr(result, "interrupted", False):
             return GridRun(cells, interrupted=result)
         if progress is not None:

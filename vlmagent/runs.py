@@ -81,7 +81,7 @@ def build_agent(
     from vlmagent.seeding import seed_everything
 
     seed_everything(seed)
-    return make_agent(agent_kind, env=env, env_options=env_options, **options)
+    return make_agent(agent_kind, env=env, env_options=env_options, seed=seed, **options)
 
 
 def cnn_dry_run_report(

@@ -43,14 +43,17 @@ def agent_kind(name: str, what: str = "agent") -> AgentKind:
 
 
 def make_agent(
-    kind: str, *, env: str, env_options: dict[str, Any] | None = None, **options: Any
+    kind: str, *, env: str, env_options: dict[str, Any] | None = None, seed: int = 0,
+    **options: Any
 ) -> Any:
     """Build an agent for env ``env``.
 
     ``kind`` is ``vlm`` (options: the fields of :class:`vlmagent.agents.vlm.VLMConfig`),
     ``cnn`` (options: the fields of :class:`vlmagent.agents.config.CNNConfig`) or
     ``random`` (no options).
-    The action names come from the env and its ``env_options``.
+    The action names come from the env and its ``env_options``. ``seed`` seeds the VLM's
+    freshly initialised heads (the CNN's weights follow the global RNG, seeded by the
+    caller).
     """
     from vlmagent.envs import action_names
 
@@ -61,5 +64,5 @@ def make_agent(
     if kind == "vlm":
         from vlmagent.agents.vlm import VLMConfig
 
-        return cls.from_config(VLMConfig(**options), names)
+        return cls.from_config(VLMConfig(**options), names, seed=seed)
     return cls(names, **options)

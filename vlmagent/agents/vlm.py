@@ -163,6 +163,7 @@ class VLMAgent(Agent):
             self.value_head = ValueHead(self.scorer.value_size)
             self.policy_head = (PolicyHead(self.scorer.hidden_size, len(self.action_names))
                                 if cfg.policy_head else None)
+        self.value_head_source = self._load_shipped_value_head(loaded.source)
         self.value_head.to(loaded.device)
         if self.policy_head is not None:
             self.policy_head.to(loaded.device)
@@ -170,6 +171,24 @@ class VLMAgent(Agent):
         self.peft_model.eval()
         self._encodings: OrderedDict[bytes, EncodedStates] = OrderedDict()
         self.encode_cache_size = ENCODE_CACHE_SIZE
+
+    def _load_shipped_value_head(self, source: str) -> str | None:
+        """A value head pretrained with the model (``value_head.safetensors`` beside its
+        weights, as the bundled model has) replaces the random one, so training starts
+        with a critic that ranks states; only for the input it was trained on (``last``).
+        Returns its path, or None."""
+        path = Path(source) / VALUE_HEAD_FILE
+        if self.cfg.value_input != "last" or not path.is_file():
+            return None
+        from safetensors.torch import load_file
+
+        state = load_file(str(path))
+        try:
+            self.value_head.load_state_dict(state)
+        except RuntimeError as err:
+            raise VlmAgentError(f"{path} does not fit this model's value head: "
+                                f"{str(err).splitlines()[0]}") from None
+        return str(path)
 
     @classmethod
     def from_config(cls, cfg: VLMConfig, action_names: Sequence[str], *, seed: int = 0

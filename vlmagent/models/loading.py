@@ -183,10 +183,22 @@ def load_config(model: str | os.PathLike | None, *, trust_remote_code: bool = Fa
     return config, source, local_only
 
 
+class _OfflineTrustNote:
+    """A logging filter that drops the ``kernels`` package's note "Skipping publisher trust
+    check for '...' because Hugging Face Hub is in offline mode." (printed on every
+    bitsandbytes import with ``HF_HUB_OFFLINE=1``): offline is what the user asked for and
+    the note asks nothing of them. Every other record passes."""
+
+    @staticmethod
+    def filter(record: Any) -> bool:
+        return not str(record.getMessage()).startswith("Skipping publisher trust check")
+
+
 def quiet_libraries() -> None:
     """Silence what the libraries print on every load: transformers' progress bars and
-    info lines, and bitsandbytes' harmless note that an optional CPU kernel is missing
-    (PLATFORM.md). Warnings that matter (errors) still show."""
+    info lines, bitsandbytes' harmless note that an optional CPU kernel is missing
+    (PLATFORM.md) and the kernels package's offline-mode note (:class:`_OfflineTrustNote`).
+    Warnings that matter (errors) still show."""
     import logging
 
     import transformers
@@ -194,6 +206,9 @@ def quiet_libraries() -> None:
     transformers.utils.logging.set_verbosity_error()
     transformers.utils.logging.disable_progress_bar()
     logging.getLogger("bitsandbytes").setLevel(logging.ERROR)
+    kernels_hub = logging.getLogger("kernels._internals.hf_hub")
+    if not any(isinstance(f, _OfflineTrustNote) for f in kernels_hub.filters):
+        kernels_hub.addFilter(_OfflineTrustNote())
 
 
 def _load_processor(auto: Any, family: Family, source: str, local_only: bool,

@@ -16,6 +16,19 @@ rule-based description the envs give) with a question and its answer. Tasks:
 - ``closer``: "Which move brings me closer to the goal?" -> an optimal move (skipped when
   the right action is to pick up or the agent already faces the target).
 - ``trap`` (FrozenLake): "Which moves lead into a trap?" -> their names, or "none".
+- ``generate``: the generating policy's prompt, EXACTLY as the agent writes it (the state
+  prompt, then :data:`vlmagent.answers.DEFAULT_INSTRUCTION` naming the env's actions) ->
+  ``<think>`` a short reasoning the description makes true (where the goal or the
+  nearest asked-for object is, the traps next to the agent, the object ahead that the
+  mission does not ask for) ``</think><answer>`` an optimal action ``</answer>``.
+- ``compare`` (MiniGrid, an object 1 step ahead): "Is the object ahead of me the one my
+  mission asks for?" -> "Yes, ..." / "No, ... is not ..." (the mission's object and the
+  one in front, compared by color and type).
+
+``action`` samples also carry a value target (:attr:`Sample.value`): the discounted return
+the state is worth on the oracle's shortest path, discounted once more per step for a
+policy that is not the oracle (:class:`CorpusConfig`'s ``value_gamma`` and
+``value_rho``), so the pretrained value head ranks states by how far success is.
 
 Spatial/closer/trap prompts carry the description with probability ``text_prob``; without
 it the answer must come from the image.
@@ -54,6 +67,7 @@ from typing import Any
 
 import numpy as np
 
+from vlmagent.answers import ANSWER_CLOSE, ANSWER_OPEN, THINK_CLOSE, THINK_OPEN, instruction
 from vlmagent.envs.describe import describe_frozenlake, describe_minigrid
 from vlmagent.envs.frozenlake import FROZENLAKE_ACTIONS
 from vlmagent.envs.render import FrozenLakeRenderer
@@ -71,11 +85,12 @@ from vlmagent.pretrain.oracle import (
     frozenlake_distances,
     frozenlake_trap_moves,
     minigrid_best_actions,
+    minigrid_distance,
     simulate_macro,
 )
 from vlmagent.prompts import DEFAULT_ACTION_TEMPLATE, DEFAULT_STATE_TEMPLATE
 
-TASK_NAMES = ("caption", "spatial", "action", "closer", "trap")
+TASK_NAMES = ("caption", "spatial", "action", "closer", "trap", "generate", "compare")
 FROZENLAKE_SIZES = (4, 5, 6, 7, 9, 10)
 
 #: Default mix of scene sources (normalised). About a third FrozenLake, a third GoTo
@@ -103,11 +118,13 @@ DEFAULT_SOURCE_WEIGHTS: dict[str, float] = {
 }
 
 DEFAULT_TASK_WEIGHTS: dict[str, float] = {
-    "action": 0.6,
-    "caption": 0.1,
-    "spatial": 0.15,
-    "closer": 0.1,
-    "trap": 0.05,
+    "action": 0.45,
+    "generate": 0.15,
+    "caption": 0.07,
+    "spatial": 0.12,
+    "closer": 0.07,
+    "compare": 0.1,
+    "trap": 0.04,
 }
 
 #: English verbs for "pick up" used to paraphrase pickup missions (see the module docstring).
@@ -149,7 +166,10 @@ class Sample:
     description: str
     """The state's full description (also when the prompt leaves it out)."""
     best_actions: tuple[str, ...] = ()
-    """Every oracle-optimal action of the state (``action``/``closer``; the answer names one)."""
+    """Every oracle-optimal action of the state (``action``/``closer``/``generate``; the
+    answer names one)."""
+    value: float | None = None
+    """``action`` samples: the value target of the state (see the module docstring)."""
 
 
 @dataclass
@@ -166,7 +186,7 @@ class CorpusConfig:
     """Samples drawn from one map or env reset, each with its own agent pose and task."""
     max_premoves: int = 6
     """MiniGrid: up to this many random macros move the agent away from the reset pose."""
-    facing_prob: float = 0.2
+    facing_prob: float = 0.3
     """MiniGrid: chance that the agent is put right in front of an object (target or not)."""
     facing_target_prob: float = 0.15
     """MiniGrid: chance that the agent is put right in front of a target of its mission (the
@@ -181,6 +201,12 @@ class CorpusConfig:
     """Probability that a FrozenLake cell is frozen (the env's value)."""
     frozenlake_transform_prob: float = 0.25
     """Chance that a FrozenLake map is rotated/mirrored (so every move is sometimes best)."""
+    value_gamma: float = 0.99
+    """The discount of the value targets (PPO's default gamma)."""
+    value_rho: float = 0.95
+    """A further discount per step of the oracle's path in the value targets: the chance
+    that a policy short of the oracle's keeps on course (the targets are then nearer to
+    what a pretrained policy gets than the oracle's own return)."""
 
 
 def forbidden_reason(source: str, size: int | None = None) -> str | None:
@@ -303,6 +329,60 @@ def parse_action_answer(answer: str) -> str | None:
     return None
 
 
+def generation_prompt(description: str, actions: Iterable[str]) -> str:
+    """The user text of a ``generate`` sample: what the generating policy's prompt holds
+    (:meth:`vlmagent.prompts.PromptBuilder.generation_prompt`, default templates)."""
+    return f"{DEFAULT_STATE_TEMPLATE.format(description)} {instruction(list(actions))}"
+
+
+def generation_answer(reasoning: str, action: str) -> str:
+    """``<think>reasoning</think><answer>action</answer>``."""
+    return f"{THINK_OPEN}{reasoning}{THINK_CLOSE}{ANSWER_OPEN}{action}{ANSWER_CLOSE}"
+
+
+_AHEAD = "1 step ahead of me"
+
+
+def _object_ahead(description: str) -> str | None:
+    """The key, ball or box 1 step ahead of the agent (``a blue key``), if any."""
+    return next((t for t, w in seen_things(description)
+                 if w == _AHEAD and t.split()[-1] in _TYPES), None)
+
+
+def _matches(thing: str, target_phrase: str) -> bool:
+    """Whether the description's ``thing`` (``a red ball``) fits the mission's phrase
+    (``the red ball``, ``a ball``, ``the red object``)."""
+    want = [w for w in target_phrase.split() if w not in ("a", "an", "the", "object")]
+    return all(w in thing.split() for w in want)
+
+
+def _target_reasoning(description: str, target_phrase: str | None, ahead_is_target: bool
+                      ) -> str:
+    """What a ``generate`` sample thinks on MiniGrid: where the nearest object the mission
+    asks for is (or that none is in sight), and an object ahead that is not it."""
+    if not target_phrase:
+        return "I look for my goal."
+    things = seen_things(description)
+    wanted = _definite(target_phrase)
+    near = next(((t, w) for t, w in things if _matches(t, target_phrase)), None)
+    said = (f"{_cap(_definite(near[0]))} is {near[1]}." if near is not None
+            else f"I don't see {wanted}.")
+    ahead = _object_ahead(description)
+    if ahead is not None and not ahead_is_target:
+        said += f" {_cap(ahead)} is {_AHEAD}, not {wanted}."
+    return said
+
+
+def _compare_answer(description: str, target_phrase: str | None, ahead_is_target: bool
+                    ) -> str:
+    """The answer of a ``compare`` sample (an object is 1 step ahead)."""
+    ahead = _object_ahead(description) or "nothing"
+    wanted = _definite(target_phrase or "my goal")
+    if ahead_is_target:
+        return f"Yes, {_definite(ahead)} is {_AHEAD}."
+    return f"No, {ahead} is {_AHEAD}, not {wanted}."
+
+
 def _yes_no(thing: str, where: str, yes: bool) -> str:
     return f"Yes, there is a {thing} {where}." if yes else f"No, there is no {thing} {where}."
 
@@ -350,7 +430,8 @@ class _Generator:
             description = describe_frozenlake(desc, row, col, last, cfg.frozenlake_fov)
             best = frozenlake_best_actions(rows, row, col, dist)
             traps = frozenlake_trap_moves(rows, row, col)
-            task = self._pick_task(rng, ("caption", "spatial", "action", "closer", "trap"))
+            task = self._pick_task(
+                rng, ("caption", "spatial", "action", "closer", "trap", "generate"))
             if task is None:
                 continue
             prompt, answer = self._frozenlake_qa(task, description, best, traps, rng)
@@ -363,6 +444,7 @@ class _Generator:
                 size=n,
                 description=description,
                 best_actions=_best_names(task, best, FROZENLAKE_ACTIONS),
+                value=(self._value(int(dist[row, col]), None) if task == "action" else None),
             )
 
     def _frozenlake_qa(
@@ -377,6 +459,13 @@ class _Generator:
         if task == "action":
             action = FROZENLAKE_ACTIONS[best[int(rng.integers(len(best)))]]
             return DEFAULT_STATE_TEMPLATE.format(description), action_answer(action)
+        if task == "generate":
+            action = FROZENLAKE_ACTIONS[best[int(rng.integers(len(best)))]]
+            things = seen_things(description)
+            said = [f"The goal is {w}." for t, w in things if t == "the goal"]
+            said += [f"A trap is {w}." for t, w in things if t == "a trap"]
+            return (generation_prompt(description, FROZENLAKE_ACTIONS),
+                    generation_answer(" ".join(said), action))
         if task == "closer":
             action = FROZENLAKE_ACTIONS[best[int(rng.integers(len(best)))]]
             q = "Which move brings me closer to the goal?"
@@ -442,15 +531,24 @@ class _Generator:
                 env.grid, (x, y), d, env.carrying, said, MACRO_NAMES
             )
             best = minigrid_best_actions(kinds, (x, y), d, targets, task)
+            ahead = _object_ahead(description)
             applicable = ["caption", "spatial"]
             if best:
-                applicable.append("action")
+                applicable += ["action", "generate"]
                 if PICKUP not in best and target_phrase:
                     applicable.append("closer")
+            if ahead is not None and target_phrase:
+                applicable.append("compare")
             task_name = self._pick_task(rng, applicable)
             if task_name is None:
                 continue
-            prompt, answer = self._minigrid_qa(task_name, description, best, target_phrase, rng)
+            prompt, answer = self._minigrid_qa(
+                task_name, description, best, target_phrase, rng,
+                ahead_is_target=front_pos(x, y, d) in target_cells)
+            value = None
+            if task_name == "action":
+                value = self._value(minigrid_distance(kinds, (x, y), d, targets, task),
+                                    int(env.max_steps))
             yield Sample(
                 image=np.ascontiguousarray(minigrid_frame(env, self.image_size)),
                 prompt=prompt,
@@ -460,6 +558,7 @@ class _Generator:
                 size=int(env.width),
                 description=description,
                 best_actions=_best_names(task_name, best, MACRO_NAMES),
+                value=value,
             )
         env.agent_pos, env.agent_dir = start[:2], start[2]
 
@@ -487,6 +586,16 @@ class _Generator:
                 state = nxt
         return state
 
+    def _value(self, distance: int, max_steps: int | None) -> float:
+        """The value target of a state ``distance`` steps from success on the oracle's
+        path (<= 0: none): ``(gamma * rho) ** (distance - 1)`` times the success reward,
+        MiniGrid's ``1 - 0.9 * distance / max_steps`` (as if the episode started here) or
+        FrozenLake's 1."""
+        if distance <= 0:
+            return 0.0
+        reward = 1.0 if max_steps is None else max(0.0, 1.0 - 0.9 * distance / max_steps)
+        return float((self.cfg.value_gamma * self.cfg.value_rho) ** (distance - 1) * reward)
+
     def _minigrid_qa(
         self,
         task: str,
@@ -494,11 +603,21 @@ class _Generator:
         best: list[int],
         target_phrase: str | None,
         rng: np.random.Generator,
+        ahead_is_target: bool = False,
     ) -> tuple[str, str]:
         p = self.cfg.text_prob
         if task == "action":
             action = MACRO_NAMES[best[int(rng.integers(len(best)))]]
             return DEFAULT_STATE_TEMPLATE.format(description), action_answer(action)
+        if task == "generate":
+            action = MACRO_NAMES[best[int(rng.integers(len(best)))]]
+            reasoning = _target_reasoning(description, target_phrase, ahead_is_target)
+            return (generation_prompt(description, MACRO_NAMES),
+                    generation_answer(reasoning, action))
+        if task == "compare":
+            q = "Is the object ahead of me the one my mission asks for?"
+            return f"{description}\n{q}", _compare_answer(description, target_phrase,
+                                                          ahead_is_target)
         if task == "closer":
             action = MACRO_NAMES[best[int(rng.integers(len(best)))]]
             q = f"Which move brings me closer to {target_phrase}?"
@@ -533,7 +652,7 @@ class _Generator:
 
 
 def _best_names(task: str, best: list[int], names: tuple[str, ...]) -> tuple[str, ...]:
-    return tuple(names[i] for i in best) if task in ("action", "closer") else ()
+    return tuple(names[i] for i in best) if task in ("action", "closer", "generate") else ()
 
 
 def _dihedral(rows: list[str], k: int) -> list[str]:

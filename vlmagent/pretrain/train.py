@@ -78,6 +78,10 @@ class PretrainConfig:
     """Side at which corpus scenes are rendered (the envs' default observation size)."""
     log_every: int = 50
     """Steps between log lines."""
+    value_coef: float = 1.0
+    """Weight of the value head's squared error on the ``action`` samples' value targets
+    (:attr:`vlmagent.pretrain.corpus.Sample.value`) in the loss; the head is shipped with
+    the model (``value_head.safetensors``). 0: no value head."""
     corpus_overrides: dict[str, Any] = field(default_factory=dict)
     """Fields of :class:`vlmagent.pretrain.corpus.CorpusConfig` to change."""
     init: str = ""
@@ -132,13 +136,16 @@ class _Batches:
 
         self.prompts: list[str] = []
         self.answers: list[str] = []
+        values = []
         images = []
         for s in samples:  # streamed: only the shrunk images are kept
             self.prompts.append(s.prompt)
             self.answers.append(s.answer)
+            values.append(np.nan if getattr(s, "value", None) is None else s.value)
             images.append(np.asarray(
                 Image.fromarray(s.image).resize((image_size, image_size), Image.BICUBIC)))
         self.images = np.stack(images)  # (N, S, S, 3) uint8
+        self.values = np.asarray(values, dtype=np.float32)  # (N,), NaN: no value target
 
     def __len__(self) -> int:
         return len(self.prompts)
@@ -167,13 +174,21 @@ def lm_loss(
     prompts: list[str],
     answers: list[str],
     action_scorer: Any | None = None,
+    value_head: Any | None = None,
+    values: np.ndarray | None = None,
+    value_coef: float = 1.0,
+    parts: dict[str, float] | None = None,
 ) -> Any:
-    """Mean over samples of the answer's mean token NLL (the scorer does the forward).
+    """Mean over samples of the answer's mean token NLL (the scorer does the forward),
+    plus ``value_coef`` times the value head's mean squared error on the samples that have
+    a value target (``values`` not NaN).
 
     With ``action_scorer`` (a scorer whose action template is the agent's), an ``action``
     sample's answer is split as the agent reads it: the template is context and only the
     action's own tokens are scored (Eq. 1's terms). Otherwise the ~15 template tokens,
-    trivial to predict, would dilute the one decision that matters in the token mean.
+    trivial to predict, would dilute the one decision that matters in the token mean. The
+    value head reads the state prompt's last token of the same forward, as the agent's does.
+    ``parts``, when given, receives the two terms (``lm``, ``value``).
     """
     from vlmagent.pretrain.corpus import parse_action_answer
     from vlmagent.scoring import merge_encoded
@@ -186,7 +201,20 @@ def lm_loss(
         else:
             encs.append(action_scorer.encode(images[i:i + 1], [prompts[i]], [action]))
     out = scorer.score_encoded(merge_encoded(encs))  # (B, 1), token-normalised
-    return -out.log_likelihoods.float().mean()
+    loss = -out.log_likelihoods.float().mean()
+    if parts is not None:
+        parts["lm"] = float(loss.detach())
+    if value_head is not None and values is not None:
+        import torch
+
+        target = torch.as_tensor(values, dtype=torch.float32, device=out.value_hidden.device)
+        keep = ~torch.isnan(target)
+        if keep.any():
+            mse = ((value_head(out.value_hidden[keep]) - target[keep]) ** 2).mean()
+            loss = loss + value_coef * mse
+            if parts is not None:
+                parts["value"] = float(mse.detach())
+    return loss
 
 
 def pretrain(
@@ -227,8 +255,12 @@ def pretrain(
     n_params = sum(p.numel() for p in model.parameters())
     log(f"model: Idefics v1, {n_params:,} parameters")
     torch.manual_seed(cfg.seed)
+    value_head = _value_head(cfg, model)
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and "embed" not in n]
     no_decay = [p for n, p in model.named_parameters() if not (p.ndim >= 2 and "embed" not in n)]
+    if value_head is not None:
+        decay += [p for p in value_head.parameters() if p.ndim >= 2]
+        no_decay += [p for p in value_head.parameters() if p.ndim < 2]
     opt = torch.optim.AdamW(
         [{"params": decay, "weight_decay": cfg.weight_decay},
          {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr, betas=(0.9, 0.95),
@@ -244,12 +276,20 @@ def pretrain(
     model.train()
     t1 = time.perf_counter()
     with threads.adaptive():
-        history = _train_steps(cfg, model, opt, lr_at, rng, data, scorer, action_scorer, log, t1)
+        history = _train_steps(cfg, model, opt, lr_at, rng, data, scorer, action_scorer, log, t1,
+                               value_head)
     model.eval()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     model.save_pretrained(out_dir)
     processor.save_pretrained(out_dir)
+    if value_head is not None:
+        from safetensors.torch import save_file
+
+        from vlmagent.agents.vlm import VALUE_HEAD_FILE
+
+        save_file({k: v.detach().contiguous() for k, v in value_head.state_dict().items()},
+                  str(out_dir / VALUE_HEAD_FILE))
     summary = {
         "config": asdict(cfg),
         "corpus": asdict(corpus_cfg),
@@ -267,29 +307,55 @@ def pretrain(
     return summary
 
 
+def _value_head(cfg: PretrainConfig, model: Any) -> Any:
+    """The value head trained with the model (the agent's :class:`ValueHead`; an ``init``
+    model's own when it ships one), or None with ``value_coef`` 0."""
+    if cfg.value_coef <= 0:
+        return None
+    from vlmagent.agents.vlm import VALUE_HEAD_FILE, ValueHead
+
+    head = ValueHead(int(model.config.hidden_size))
+    path = Path(cfg.init) / VALUE_HEAD_FILE if cfg.init else None
+    if path is not None and path.is_file():
+        from safetensors.torch import load_file
+
+        head.load_state_dict(load_file(str(path)))
+    return head
+
+
 def _train_steps(cfg: PretrainConfig, model: Any, opt: Any, lr_at: Callable[[int], float],
                  rng: np.random.Generator, data: _Batches, scorer: Any, action_scorer: Any,
-                 log: Callable[[str], None], t1: float) -> list[dict[str, Any]]:
+                 log: Callable[[str], None], t1: float, value_head: Any = None
+                 ) -> list[dict[str, Any]]:
     """The optimizer steps; returns the loss history."""
     import torch
 
-    history, window = [], []
+    params = list(model.parameters()) + (list(value_head.parameters()) if value_head else [])
+    history, window, value_window = [], [], []
     for step in range(cfg.steps):
         threads.adapt()
         idx = rng.integers(0, len(data), size=cfg.batch_size)
         for g in opt.param_groups:
             g["lr"] = lr_at(step)
+        parts: dict[str, float] = {}
         loss = lm_loss(scorer, data.images[idx], [data.prompts[i] for i in idx],
-                       [data.answers[i] for i in idx], action_scorer)
+                       [data.answers[i] for i in idx], action_scorer, value_head,
+                       data.values[idx], cfg.value_coef, parts)
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
         opt.step()
-        window.append(float(loss.detach()))
+        window.append(parts["lm"])
+        if "value" in parts:
+            value_window.append(parts["value"])
         if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
             mean = float(np.mean(window))
-            history.append({"step": step + 1, "loss": mean, "lr": lr_at(step)})
+            line = {"step": step + 1, "loss": mean, "lr": lr_at(step)}
+            if value_window:
+                line["value_mse"] = float(np.mean(value_window))
+            history.append(line)
             rate = (step + 1) / (time.perf_counter() - t1)
-            log(f"step {step + 1}/{cfg.steps} loss {mean:.4f} ({rate:.2f} steps/s)")
-            window = []
+            value = f", value MSE {line['value_mse']:.4f}" if value_window else ""
+            log(f"step {step + 1}/{cfg.steps} loss {mean:.4f}{value} ({rate:.2f} steps/s)")
+            window, value_window = [], []
     return history
