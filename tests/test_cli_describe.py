@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 
+import pytest
 from PIL import Image
 from typer.testing import CliRunner
 
@@ -100,3 +101,15 @@ def test_python_dash_m_and_light_startup() -> None:
         [sys.executable, "-m", "vlmagent", "--version"], capture_output=True, text=True
     )
     assert res.returncode == 0 and res.stdout.startswith("vlmagent ")
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--env", "frozenlake", "--fov", "-1"], "--fov must be 0 or more steps, not -1"),
+    (["--env", "frozenlake", "--size", "1"], "--size must be at least 2"),
+    (["--env", "fetch", "--max-steps", "0"], "--max-steps must be at least 1"),
+])
+def test_impossible_env_options_are_one_line_exit_2(args, message) -> None:
+    res = runner.invoke(app, ["describe", *args])
+    assert res.exit_code == 2
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert len(lines) == 1 and message in lines[0] and "Traceback" not in res.output

@@ -139,10 +139,13 @@ def test_top_layer_targets_keep_the_top_layers_of_the_language_model(loaded) -> 
     top = layers.count - 1
     assert names and all(layers.layer_of(n) == top for n in names)
     assert any("gated_cross_attn_layers" in n for n in names)  # Idefics v1's block too
-    # K >= the depth: every decoder layer, but still never the vision tower.
-    every = top_layer_targets(lm.model, ["q_proj", "k_proj", "v_proj"], 99)
+    # K = the depth: every decoder layer, but still never the vision tower.
+    every = top_layer_targets(lm.model, ["q_proj", "k_proj", "v_proj"], layers.count)
     assert {layers.layer_of(n) for n in every} == set(range(layers.count))
     assert not any("vision" in n or "perceiver" in n for n in every)
+    # More layers than the model has is a user error, not a silent "all of them".
+    with pytest.raises(VlmAgentError, match=f"has {layers.count} decoder layers"):
+        top_layer_targets(lm.model, ["q_proj"], 99)
     with pytest.raises(VlmAgentError, match="matched no module"):
         top_layer_targets(lm.model, ["no_such_proj"], 1)
 

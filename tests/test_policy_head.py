@@ -108,6 +108,8 @@ def test_save_load_round_trip_with_the_head(tiny_idefics_dir, tmp_path):
     ({"policy_head": True, "policy_mix": 1.0}, r"policy_mix must be in \[0, 1\)"),
     ({"policy_head": True, "policy_mix": -0.1}, r"policy_mix must be in \[0, 1\)"),
     ({"policy_head": True, "policy": "generate"}, "does not go with --policy generate"),
+    ({"prior_floor": 6.0}, "prior_floor needs the policy head"),
+    ({"policy_head": True, "prior_floor": -1.0}, "prior_floor must be a number >= 0"),
 ])
 def test_bad_head_settings_are_user_errors(kw, match):
     with pytest.raises(VlmAgentError, match=match):
@@ -119,3 +121,18 @@ def test_the_mixture_floor_in_numbers():
     p = torch.softmax(mixed_logits(torch.tensor([[0.0] + [-120.0] * 6]), torch.zeros(1, 7),
                                    0.1), -1)
     assert math.isclose(float(p[0, 1]), 0.1 / 7, rel_tol=1e-5)
+
+
+def test_the_prior_floor_raises_ruled_out_actions_to_best_minus_floor():
+    scores = torch.tensor([[-2.0, -7.0, -124.0, -60.0]])
+    head = torch.zeros(1, 4, requires_grad=True)
+    got = mixed_logits(scores, head, 0.0, floor=6.0)
+    torch.testing.assert_close(got, torch.tensor([[-2.0, -7.0, -8.0, -8.0]]))
+    # The head now needs +6 nats, not +122, to make a ruled-out action as likely as the best.
+    lifted = mixed_logits(scores, torch.tensor([[0.0, 0.0, 6.0, 0.0]]), 0.0, floor=6.0)
+    assert torch.softmax(lifted, -1)[0, 2] == pytest.approx(torch.softmax(lifted, -1)[0, 0])
+    torch.log_softmax(got, -1)[0, 2].backward()
+    assert head.grad[0, 2] > 0.9
+    # Scores within the floor are left as they are.
+    torch.testing.assert_close(mixed_logits(scores[:, :2], torch.zeros(1, 2), 0.0, 6.0),
+                               scores[:, :2])

@@ -14,11 +14,11 @@ import pytest
 from minigrid.core.grid import Grid
 from minigrid.core.world_object import Ball, Door, Goal, Key, Lava
 
+from vlmagent.answers import instruction, parse_answer
 from vlmagent.envs import ENVS
 from vlmagent.envs.frozenlake import FROZENLAKE_ACTIONS, RandomMapFrozenLake
 from vlmagent.envs.wrappers import MacroActions, quiet_reset
 from vlmagent.errors import VlmAgentError
-from vlmagent.answers import instruction, parse_answer
 from vlmagent.pretrain.corpus import (
     DEFAULT_SOURCE_WEIGHTS,
     TASK_NAMES,

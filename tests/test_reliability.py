@@ -344,3 +344,23 @@ def test_a_file_given_as_a_run_or_checkpoint_folder_is_named_as_such(tmp_path):
     path.write_text("x")
     one_line_error(cli("eval", "--checkpoint", path), "is a file, not a run or checkpoint")
     one_line_error(cli("train", "--resume", path), "is a file, not a run or checkpoint")
+
+
+def test_the_closing_reports_are_written_under_the_runs_lock(tmp_path, monkeypatch):
+    from vlmagent import runs
+
+    seen = []
+    real = runs.closing_reports
+
+    def closing(result, html=None):
+        with pytest.raises(VlmAgentError, match="in use by a running training"):
+            RunLock(tmp_path / "run").acquire()
+        seen.append(result.status)
+        return real(result, html)
+
+    monkeypatch.setattr(runs, "closing_reports", closing)
+    result = runs.start_training("cnn", EMPTY, config(final_eval_episodes=2), tmp_path / "run",
+                                 env_options=SMALL, agent_options={})
+    assert seen == ["completed"] and result.heldout is not None
+    assert (tmp_path / "run" / "heldout.json").is_file()
+    RunLock(tmp_path / "run").acquire().release()  # released once the command is done

@@ -114,14 +114,14 @@ def start_training(
     html: Path | None = None,
 ) -> Any:
     """Train a new agent into ``out_dir``, then write its closing reports
-    (:func:`closing_reports`); returns the trainer's TrainResult."""
+    (:func:`closing_reports`, still under the run folder's lock); returns the trainer's
+    TrainResult."""
     from vlmagent.ppo.trainer import train
 
     check_closing_reports(config, html)
     agent = build_agent(agent_kind, env, env_options, agent_options, config.seed)
-    result = train(agent, env, config, out_dir, env_options=env_options, on_update=on_update,
-                   tensorboard=tensorboard)
-    return closing_reports(result, html)
+    return train(agent, env, config, out_dir, env_options=env_options, on_update=on_update,
+                 tensorboard=tensorboard, on_finish=lambda r: closing_reports(r, html))
 
 
 def continue_training(
@@ -140,9 +140,8 @@ def continue_training(
         raise VlmAgentError(f"nothing to resume: {run_dir} does not exist")
     if html is not None:
         check_closing_reports(read_run_config(RunDir.of(run_dir))[1], html)
-    result = resume(run_dir, total_steps=total_steps, on_update=on_update,
-                    tensorboard=tensorboard)
-    return closing_reports(result, html)
+    return resume(run_dir, total_steps=total_steps, on_update=on_update,
+                  tensorboard=tensorboard, on_finish=lambda r: closing_reports(r, html))
 
 
 def check_closing_reports(config: Any, html: Path | None) -> None:

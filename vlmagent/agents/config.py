@@ -80,6 +80,12 @@ class VLMConfig:
     probability of at least ``mix / A`` from the start and the head learns actions whose
     Eq. 1 score makes them all but impossible (a wrong prior, e.g. action texts the model
     never saw); the starting policy is then no longer exactly the zero-shot one."""
+    prior_floor: float = 0.0
+    """With ``--policy-head``: Eq. 1 scores more than this many nats below the state's best
+    action are raised to it before the head's logits are added, so the head can lift an
+    action that the model's prior all but rules out (a wrong prior: action texts the model
+    never saw score hundreds of nats down) by this many nats instead; 0: off. The starting
+    (zero-shot) policy is Eq. 1 as it is."""
     policy: str = "score"
     """``score``: the softmax over each action's log-likelihood (Eq. 1, the paper's);
     ``generate``: the model writes ``<think>...</think><answer>ACTION</answer>`` and the
@@ -115,6 +121,10 @@ class VLMConfig:
             raise VlmAgentError(f"policy_mix must be in [0, 1), not {self.policy_mix}")
         if float(self.policy_mix) > 0 and not self.policy_head:
             raise VlmAgentError("policy_mix needs the policy head (--policy-head)")
+        if not math.isfinite(float(self.prior_floor)) or self.prior_floor < 0:
+            raise VlmAgentError(f"prior_floor must be a number >= 0, not {self.prior_floor}")
+        if float(self.prior_floor) > 0 and not self.policy_head:
+            raise VlmAgentError("prior_floor needs the policy head (--policy-head)")
         if self.policy_head and self.policy == "generate":
             raise VlmAgentError("the policy head scores a fixed action set: it does not go "
                                 "with --policy generate")

@@ -111,12 +111,16 @@ class PolicyHead(nn.Module):
         return self.net(h.float())
 
 
-def mixed_logits(scores: torch.Tensor, head: torch.Tensor, mix: float) -> torch.Tensor:
+def mixed_logits(scores: torch.Tensor, head: torch.Tensor, mix: float, floor: float = 0.0
+                 ) -> torch.Tensor:
     """The policy's logits (B, A) from the Eq. 1 scores and the head's logits (both (B, A)):
     ``scores + head`` (mix 0), else the log of the mixture
     ``(1 - mix) softmax(scores + head) + mix softmax(head)``: the head's own softmax keeps
     every action's probability at least ``mix / A`` at the start and gets the gradient of
-    actions the scores make all but impossible (a prior that is wrong)."""
+    actions the scores make all but impossible (a prior that is wrong). ``floor`` > 0 first
+    raises every score to at least the state's best minus ``floor``."""
+    if floor > 0:
+        scores = torch.maximum(scores, scores.max(-1, keepdim=True).values - floor)
     residual = scores + head
     if mix == 0:
         return residual
@@ -303,7 +307,7 @@ class VLMAgent(Agent):
         logits = out.log_likelihoods.float()
         if self.policy_head is not None and self._head_on:
             logits = mixed_logits(logits, self.policy_head(out.choice_hidden),
-                                  float(self.cfg.policy_mix))
+                                  float(self.cfg.policy_mix), float(self.cfg.prior_floor))
         hidden = out.value_hidden.detach() if self.cfg.detach_value else out.value_hidden
         return logits, self.value_head(hidden)
 

@@ -40,6 +40,12 @@ class EnvConfig:
                 f"image size must be {MIN_IMAGE_SIZE} to {MAX_IMAGE_SIZE} pixels, "
                 f"not {self.image_size}"
             )
+        if self.fov < 0:
+            raise VlmAgentError(f"--fov must be 0 or more steps, not {self.fov}")
+        if self.size < 2:
+            raise VlmAgentError(f"--size must be at least 2, not {self.size}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise VlmAgentError(f"--max-steps must be at least 1, not {self.max_steps}")
 
     @classmethod
     def from_options(cls, options: dict[str, Any]) -> EnvConfig:

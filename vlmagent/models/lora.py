@@ -65,7 +65,10 @@ def top_layer_targets(model: nn.Module, targets: list[str] | str, layers: int) -
     from vlmagent.models.layers import decoder_layers
 
     dec = decoder_layers(model)
-    first = max(0, dec.count - layers)
+    if layers > dec.count:
+        raise VlmAgentError(f"--lora-layers {layers}: the language model has {dec.count} "
+                            f"decoder layers; use 1 to {dec.count}, or 0 for all of them")
+    first = dec.count - layers
 
     def selected(name: str) -> bool:
         if isinstance(targets, str):
