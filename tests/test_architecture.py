@@ -1,9 +1,12 @@
 """The shape of the code, checked: no import loop, the PPO code in functions that fit on a
-screen, and the run folder's file names spelled in :mod:`vlmagent.rundir` only."""
+screen, no module over a few screens, the CLI's entry point light, and the run folder's file
+names spelled in :mod:`vlmagent.rundir` only."""
 
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "vlmagent"
@@ -13,6 +16,15 @@ RUN_FOLDERS = {"final", "checkpoints", "tensorboard", "config.json"}
 #: Modules about Hugging Face model folders, whose own ``config.json`` is not a run's.
 MODEL_FOLDER_MODULES = {"models/loading.py", "pretrain/train.py"}
 MAX_PPO_FUNCTION_LINES = 80
+MAX_MODULE_LINES = 500
+#: Modules over MAX_MODULE_LINES today, each being split by someone right now. Take one off
+#: when its split lands; never add one (split the module instead). ``testing/`` (the tiny
+#: model builders) is exempt as a whole.
+LONG_MODULES_BEING_SPLIT = {
+    "viewer.py",
+    "pretrain/corpus.py",
+    "agents/vlm.py",
+}
 
 
 def _modules() -> dict[str, Path]:
@@ -141,3 +153,28 @@ def test_run_folder_names_are_spelled_in_rundir_only() -> None:
                   and id(node) not in docs):
                 spelled.append(f"{where}:{node.lineno} {node.value!r}")
     assert spelled == []
+
+
+def test_no_module_is_longer_than_a_few_screens() -> None:
+    assert "cli.py" not in LONG_MODULES_BEING_SPLIT
+    long = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        where = path.relative_to(PACKAGE).as_posix()
+        if where.startswith("testing/") or where in LONG_MODULES_BEING_SPLIT:
+            continue
+        lines = len(path.read_text().splitlines())
+        if lines > MAX_MODULE_LINES:
+            long.append(f"{where} ({lines} lines)")
+    assert long == []
+
+
+def test_the_cli_entry_point_imports_nothing_heavy() -> None:
+    # main() installs the signal handling of vlmagent.ppo.runio before every command,
+    # --help included: that module must stay light to import.
+    code = (
+        "import sys, vlmagent.cli, vlmagent.ppo.runio; "
+        "print([m for m in ('torch', 'transformers', 'peft', 'bitsandbytes', 'rich.console') "
+        "if m in sys.modules])"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"

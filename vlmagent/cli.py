@@ -1,18 +1,17 @@
 """The `vlmagent` command line: describe, zeroshot, train, eval, compare.
 
 Thin by design: each command parses options, calls the library (:mod:`vlmagent.runs`,
-:mod:`vlmagent.grid`, ...) and prints. The options of the settings (PPO, VLM, CNN, env)
-are generated from their config dataclasses (:mod:`vlmagent.settings`). Heavy imports
-(torch, transformers, peft) happen inside the commands, so ``vlmagent --help`` and
-``vlmagent describe`` start fast. Errors a user can cause are raised as
+:mod:`vlmagent.grid`, ...) and hands the result to :mod:`vlmagent.console` to print. The
+options of the settings (PPO, VLM, CNN, env) are generated from their config dataclasses
+(:mod:`vlmagent.settings`). Heavy imports (torch, transformers, peft) happen inside the
+commands, so ``vlmagent --help`` and ``vlmagent describe`` start fast. SIGTERM is Ctrl-C
+(:func:`vlmagent.ppo.runio.sigterm_as_ctrl_c`). Errors a user can cause are raised as
 :class:`~vlmagent.errors.VlmAgentError` and printed as one line with exit code 2.
 """
 
 from __future__ import annotations
 
-import contextlib
 import functools
-import json
 import os
 import sys
 from collections.abc import Callable
@@ -21,6 +20,7 @@ from typing import Annotated, Any, TypeVar
 
 import typer
 
+from vlmagent import console as show
 from vlmagent.agents.config import CNNConfig, VLMConfig
 from vlmagent.envs.config import EnvConfig
 from vlmagent.errors import VlmAgentError
@@ -67,12 +67,6 @@ def _debug() -> bool:
     return os.environ.get("VLMAGENT_DEBUG", "").strip().lower() in ("1", "true", "yes")
 
 
-def _console():
-    from rich.console import Console
-
-    return Console()
-
-
 def _version(value: bool) -> None:
     if value:
         from vlmagent import __version__
@@ -108,37 +102,21 @@ PPO_OPTIONS = OptionGroup("ppo", PPOConfig, panel="PPO: {section} (default: the 
                           show_default=False)
 CNN_OPTIONS = OptionGroup("cnn", CNNConfig, panel="CNN policy", prefix="cnn")
 
-EnvOpt = Annotated[
-    str,
-    typer.Option(
-        "--env",
-        "-e",
-        help="Environment: frozenlake, fetch, gotoredballgrey, or any MiniGrid-*/BabyAI-* id.",
-    ),
-]
+EnvOpt = Annotated[str, typer.Option("--env", "-e", help="Environment: frozenlake, fetch, "
+                                     "gotoredballgrey, or any MiniGrid-*/BabyAI-* id.")]
 SeedOpt = Annotated[int, typer.Option("--seed", "-s", help="Random seed.")]
 JsonOpt = Annotated[
     bool, typer.Option("--json", help="Print machine-readable JSON instead of tables.")
 ]
-DryRunOpt = Annotated[
-    bool,
-    typer.Option(
-        "--dry-run",
-        help="Print the model family, parameter counts and weight memory, then exit "
-        "(works on a directory holding only config.json).",
-    ),
-]
+DryRunOpt = Annotated[bool, typer.Option(
+    "--dry-run", help="Print the model family, parameter counts and weight memory, then exit "
+    "(works on a directory holding only config.json).")]
 EpisodesOpt = Annotated[int, typer.Option("--episodes", help="Evaluation episodes.")]
 GreedyOpt = Annotated[bool, typer.Option("--greedy", help="Take the most likely action.")]
-HtmlOpt = Annotated[
-    Path | None,
-    typer.Option(
-        "--html",
-        help="Write one self-contained HTML page of the episodes, step by step: the image "
-        "(also as the model received it), description, prompt, action probabilities "
-        "(log-likelihoods for a VLM), value, reward. Arrow keys move between steps.",
-    ),
-]
+HtmlOpt = Annotated[Path | None, typer.Option(
+    "--html", help="Write one self-contained HTML page of the episodes, step by step: the image "
+    "(also as the model received it), description, prompt, action probabilities "
+    "(log-likelihoods for a VLM), value, reward. Arrow keys move between steps.")]
 
 
 def env_options(given: dict[str, Any]) -> dict[str, Any]:
@@ -146,88 +124,11 @@ def env_options(given: dict[str, Any]) -> dict[str, Any]:
     return EnvConfig.from_options(given).to_options()
 
 
-# ------------------------------------------------------------------ rendering
-def print_stats(console: Any, row: dict[str, Any], title: str) -> None:
-    """The results table zeroshot and eval print."""
-    from rich.table import Table
-
-    table = Table(title=title, title_justify="left")
-    columns = ["episodes", "mean return", "success rate", "mean length", "95% CI"]
-    cells = [
-        str(row["episodes"]),
-        f"{row['mean_return']:.3f} ± {row['std_return']:.3f}",
-        f"{row['success_rate']:.0%}",
-        f"{row['mean_length']:.1f}",
-        f"[{row['ci95_low']:.3f}, {row['ci95_high']:.3f}]",
-    ]
-    if row.get("invalid_share") is not None:  # a generating policy
-        columns.append("invalid steps")
-        cells.append(f"{row['invalid_share']:.0%}")
-    for col in columns:
-        table.add_column(col, justify="right")
-    table.add_row(*cells)
-    console.print(table)
-
-
-def _progress_columns(*extra: Any) -> list[Any]:
-    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
-
-    return [TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), *extra,
-            TimeElapsedColumn()]
-
-
-@contextlib.contextmanager
-def _episode_progress(label: str, episodes: int, quiet: bool):
-    """A rich progress bar over evaluation episodes (none with ``quiet``); yields the
-    ``on_episode`` callback that feeds it."""
-    from rich.progress import Progress, TextColumn
-
-    columns = _progress_columns(TextColumn("mean return {task.fields[mean]}"))
-    with Progress(*columns, disable=quiet, transient=True) as progress:
-        task = progress.add_task(label, total=episodes, mean="-")
-        total = [0.0]
-
-        def on_episode(done: int, ret: float, length: int) -> None:
-            total[0] += ret
-            progress.update(task, completed=done, mean=f"{total[0] / done:.3f}")
-
-        yield on_episode
-
-
-def _loading(console: Any, what: str, quiet: bool) -> Any:
-    """A spinner while a model or checkpoint loads (nothing with ``quiet``)."""
-    return contextlib.nullcontext() if quiet else console.status(f"loading {what}...",
-                                                                 spinner="dots")
-
-
 def _check_html(html: Path | None) -> None:
     if html is not None:
         from vlmagent.viewer import check_html_path
 
         check_html_path(html)
-
-
-def _say_html(console: Any, html: Path | None, size: int | None) -> None:
-    if html is not None and size is not None:
-        console.print(f"html: {html} ({size / 1e6:.2f} MB)", highlight=False)
-
-
-def _print_report(report: dict[str, Any]) -> None:
-    from rich.table import Table
-
-    table = Table(title="dry run", show_header=False, title_justify="left")
-    for k, v in report.items():
-        table.add_row(k, f"{v:,}" if isinstance(v, int) else str(v))
-    _console().print(table)
-
-
-def _print_result(console: Any, ev: Any, title: str, html: Path | None) -> None:
-    """The end of zeroshot and eval: the table and where the files went."""
-    print_stats(console, ev.row, title)
-    console.print(f"results: {ev.result_path}", highlight=False)
-    if ev.row.get("gif"):
-        console.print(f"gif: {ev.row['gif']}", highlight=False)
-    _say_html(console, html, ev.html_bytes)
 
 
 # ------------------------------------------------------------------ describe
@@ -267,41 +168,7 @@ def describe(
         out = default_run_dir("describe", env, seed=seed)
     records = describe_steps(env, seed=seed, steps=steps, out=out if render else None,
                              **env_options(env_opts))
-    if json_:
-        for rec in records:
-            typer.echo(json.dumps(rec))
-        return
-    console = _console()
-    for rec in records:
-        _print_step(console, rec)
-
-
-def _print_step(console: Any, rec: dict[str, Any]) -> None:
-    from rich.markup import escape
-    from rich.panel import Panel
-
-    if rec["step"] == 0 or rec["action"] is None:
-        title = f"{rec['env']}  seed {rec['seed']}  reset"
-    else:
-        end = (
-            " [bold]terminated[/]"
-            if rec["terminated"]
-            else " [bold]truncated[/]"
-            if rec["truncated"]
-            else ""
-        )
-        title = (
-            f"step {rec['step']}: [cyan]{escape(rec['action'])}[/]  reward {rec['reward']:g}{end}"
-        )
-    if console.is_terminal:
-        console.print(Panel(escape(rec["text"]), title=title, title_align="left", expand=False))
-    else:  # piped: plain text, no wrapping, no markup
-        from rich.text import Text
-
-        typer.echo(Text.from_markup(title).plain)
-        typer.echo(rec["text"])
-    if rec["image"]:
-        typer.echo(f"image: {rec['image']}")
+    show.print_steps(records, json_)
 
 
 # ------------------------------------------------------------------ zeroshot
@@ -352,21 +219,19 @@ def zeroshot(
     from vlmagent import runs
     from vlmagent.agents import make_agent
 
-    console = _console()
-    with _loading(console, "model", json_ or agent != "vlm"):
+    console = show.make_console()
+    with show.loading(console, "model", json_ or agent != "vlm"):
         policy = make_agent(agent, env=env, env_options=env_opts, **opts)
     name = runs.run_name(agent, runs.agent_policy(policy))
     out = out or runs.default_run_dir("zeroshot", env, name, seed)
-    with _episode_progress(env, episodes, quiet=json_) as on_episode:
+    with show.episode_progress(env, episodes, quiet=json_) as on_episode:
         ev = runs.evaluate_to_result(
             policy, env, out, kind="zeroshot", episodes=episodes, seed=seed, greedy=greedy,
             env_options=env_opts, on_episode=on_episode, html=html,
             html_title=f"{env}: {agent} zero-shot",
         )
-    if json_:
-        typer.echo(json.dumps(ev.row))
-        return
-    _print_result(console, ev, f"{env}: {agent} zero-shot ({ev.row['model'] or 'uniform'})", html)
+    title = f"{env}: {agent} zero-shot ({ev.row['model'] or 'uniform'})"
+    show.print_result(console, ev, title, html, json_)
 
 
 def _dry_run(env: str, env_opts: dict[str, Any], opts: dict[str, Any], json_: bool,
@@ -378,10 +243,7 @@ def _dry_run(env: str, env_opts: dict[str, Any], opts: dict[str, Any], json_: bo
 
     report = dry_run_report(VLMConfig(**opts), len(action_names(env, **env_opts)), env=env,
                             env_options=env_opts, minibatch_size=minibatch_size)
-    if json_:
-        typer.echo(json.dumps(report))
-        return
-    _print_report(report)
+    show.print_report(report, json_)
 
 
 # ------------------------------------------------------------------ train
@@ -431,11 +293,10 @@ def train(
     from vlmagent import runs
 
     if resume is not None:
-        result = _run_training(
-            lambda cb: runs.continue_training(resume, total_steps=ppo.get("total_steps"),
-                                              on_update=cb, tensorboard=tensorboard, html=html),
-            json_,
-        )
+        with show.training_progress(quiet=json_) as on_update:
+            result = runs.continue_training(resume, total_steps=ppo.get("total_steps"),
+                                            on_update=on_update, tensorboard=tensorboard,
+                                            html=html)
         _finish_training(result, json_)
         return
     if agent not in ("vlm", "cnn"):
@@ -451,88 +312,21 @@ def train(
             _dry_run(env, env_opts, opts, json_,
                      minibatch_size=max(1, config.batch_size // config.num_minibatches))
         else:
-            report = runs.cnn_dry_run_report(env, env_opts, opts, config.seed)
-            typer.echo(json.dumps(report)) if json_ else _print_report(report)
+            show.print_report(runs.cnn_dry_run_report(env, env_opts, opts, config.seed), json_)
         return
     out = out or runs.default_run_dir("train", env, runs.run_name(agent, opts.get("policy")),
                                 config.seed)
-    result = _run_training(
-        lambda cb: runs.start_training(agent, env, config, out, env_options=env_opts,
-                                       agent_options=opts, on_update=cb,
-                                       tensorboard=tensorboard, html=html),
-        json_,
-    )
+    with show.training_progress(quiet=json_) as on_update:
+        result = runs.start_training(agent, env, config, out, env_options=env_opts,
+                                     agent_options=opts, on_update=on_update,
+                                     tensorboard=tensorboard, html=html)
     _finish_training(result, json_)
-
-
-def _run_training(run: Callable[[Any], Any], json_: bool) -> Any:
-    """``run(on_update)``: with ``json_`` silently, else under a rich progress bar fed by
-    the trainer's updates. The bar appears with the first update, so errors while
-    loading print alone."""
-    if json_:
-        return run(None)
-    from rich.progress import Progress, TextColumn
-
-    progress = Progress(
-        *_progress_columns(TextColumn(
-            "{task.fields[sps]} steps/s  return {task.fields[ret]}  success {task.fields[succ]}"
-            "{task.fields[moved]}{task.fields[invalid]}"
-        )),
-        console=_console(),
-    )
-    task: list[Any] = []
-
-    def fmt(v: Any, spec: str) -> str:
-        return "-" if v is None else format(v, spec)
-
-    def on_update(m: dict[str, Any]) -> None:
-        if not task:
-            progress.start()
-            task.append(progress.add_task("training", total=m["total_steps"], sps="-",
-                                          ret="-", succ="-", moved="", invalid=""))
-        progress.update(
-            task[0],
-            completed=m["global_step"],
-            # A batch of whole episodes may end a little past the planned steps.
-            total=max(m["total_steps"], m["global_step"]),
-            sps=fmt(m.get("sps"), ".0f"),
-            ret=fmt(m.get("mean_return"), ".3f"),
-            succ=fmt(m.get("success_rate"), ".0%"),
-            # How far the policy moved from its start on the probe states, and its entropy.
-            moved="" if m.get("probe_kl") is None
-            else f"  moved {m['probe_kl']:.3f}  entropy {m['probe_entropy']:.2f}",
-            # A generating policy's share of invalid steps in the last rollout.
-            invalid="" if m.get("invalid_share") is None
-            else f"  invalid {m['invalid_share']:.0%}",
-        )
-
-    try:
-        return run(on_update)
-    finally:
-        progress.stop()
 
 
 def _finish_training(result: Any, json_: bool) -> None:
     if int(os.environ.get("RANK", "0")) != 0:  # accelerate/torchrun: the main process reports
         raise typer.Exit(130 if result.interrupted else 0)
-    if json_:
-        typer.echo(
-            json.dumps(
-                {
-                    "status": result.status,
-                    "global_step": result.global_step,
-                    "out_dir": str(result.out_dir),
-                    "checkpoint": str(result.checkpoint),
-                    "last_metrics": result.last_metrics,
-                    "heldout": result.heldout,
-                    "html": None if result.html is None else str(result.html),
-                }
-            )
-        )
-    else:
-        typer.echo(result.message)
-        if not result.interrupted:
-            typer.echo(f"evaluate it with: vlmagent eval --checkpoint {result.checkpoint}")
+    show.print_training_result(result, json_)
     if result.interrupted:
         raise typer.Exit(130)
 
@@ -550,20 +344,13 @@ def _finish_training(result: Any, json_: bool) -> None:
 )
 @user_errors
 def eval_(
-    checkpoint: Annotated[
-        Path,
-        typer.Option(
-            "--checkpoint", "-c", help="A checkpoint folder, or a run folder (its latest)."
-        ),
-    ],
+    checkpoint: Annotated[Path, typer.Option(
+        "--checkpoint", "-c", help="A checkpoint folder, or a run folder (its latest).")],
     episodes: EpisodesOpt = 20,
     seed: SeedOpt = 0,
     greedy: GreedyOpt = False,
-    gif: Annotated[
-        Path | None,
-        typer.Option(
-            "--gif", help="Write an animated GIF of one episode with the action probabilities."
-        ),
+    gif: Annotated[Path | None, typer.Option(
+        "--gif", help="Write an animated GIF of one episode with the action probabilities.")
     ] = None,
     json_: JsonOpt = False,
     out: Annotated[
@@ -578,24 +365,21 @@ def eval_(
     if episodes < 1:
         raise VlmAgentError(f"--episodes must be >= 1, not {episodes}")
     _check_html(html)
-    console = _console()
-    with _loading(console, "checkpoint", json_):
+    console = show.make_console()
+    with show.loading(console, "checkpoint", json_):
         policy, info = runs.load_for_eval(checkpoint)
     env, env_opts = info["env"], dict(info.get("env_options") or {})
     title = f"{env}: {policy.kind} checkpoint at step {info.get('global_step')}"
     name = runs.run_name(policy.kind, runs.agent_policy(policy))
     out = out or runs.default_run_dir("eval", env, name, seed)
-    with _episode_progress(env, episodes, quiet=json_) as on_episode:
+    with show.episode_progress(env, episodes, quiet=json_) as on_episode:
         ev = runs.evaluate_to_result(
             policy, env, out, kind="eval", episodes=episodes, seed=seed, greedy=greedy,
             env_options=env_opts, on_episode=on_episode, gif=gif, html=html, html_title=title,
             extra={"checkpoint": str(Path(checkpoint).resolve()),
                    "global_step": info.get("global_step")},
         )
-    if json_:
-        typer.echo(json.dumps(ev.row))
-        return
-    _print_result(console, ev, title, html)
+    show.print_result(console, ev, title, html, json_)
 
 
 # ------------------------------------------------------------------ compare
@@ -613,11 +397,8 @@ def eval_(
 @with_options(ENV_OPTIONS)
 def compare(
     env_opts: dict[str, Any],
-    run_dirs: Annotated[
-        list[Path] | None,
-        typer.Argument(
-            help="Run folders (train runs, zeroshot/eval results), searched at any depth."
-        ),
+    run_dirs: Annotated[list[Path] | None, typer.Argument(
+        help="Run folders (train runs, zeroshot/eval results), searched at any depth.")
     ] = None,
     env: Annotated[
         list[str] | None,
@@ -653,14 +434,9 @@ def compare(
         str, typer.Option("--source", help="Curves from 'metrics' (training) or 'eval' episodes.")
     ] = "metrics",
     json_: JsonOpt = False,
-    html: Annotated[
-        Path | None,
-        typer.Option(
-            "--html",
-            help="Also write the figure, the tables and the findings as one self-contained "
-            "HTML page.",
-        ),
-    ] = None,
+    html: Annotated[Path | None, typer.Option(
+        "--html", help="Also write the figure, the tables and the findings as one "
+        "self-contained HTML page.")] = None,
 ) -> None:
     """The paper's Figure 2: return vs env steps per env and agent, mean +- std over seeds."""
     from vlmagent import compare as cmp
@@ -671,7 +447,7 @@ def compare(
     if env:
         grid_dir = out or default_run_dir("compare")
         png = grid_dir / "compare.png"
-        with _GridBars(quiet=json_) as bars:
+        with show.GridBars(quiet=json_) as bars:
             done = grid.run_grid(
                 grid_dir, env, [a.strip() for a in agents.split(",") if a.strip()], seeds,
                 total_steps=total_steps, episodes=episodes, model=model,
@@ -694,73 +470,14 @@ def compare(
 
         size = write_compare_report(html, result)
         result["html"] = str(html)
-    if json_:
-        typer.echo(json.dumps(result))
-        return
-    console = _console()
-    for table in cmp.render_tables(result["table"]):
-        console.print(table)
-    if result["findings"]:
-        console.print(cmp.render_findings(result["findings"]))
-    console.print(f"figure: {result['png']}", highlight=False)
-    if result["findings"]:
-        folder = Path(result["png"]).parent
-        console.print(f"findings: {folder / 'findings.md'}, {folder / 'findings.json'}",
-                      highlight=False)
-    _say_html(console, html, size)
-
-
-class _GridBars:
-    """Progress bars of :func:`vlmagent.grid.run_grid` (a :class:`~vlmagent.grid.GridProgress`):
-    one over the cells, one over the current cell's steps or episodes."""
-
-    def __init__(self, quiet: bool) -> None:
-        from rich.progress import Progress
-
-        self.progress = Progress(*_progress_columns(), console=_console(), disable=quiet)
-        self.overall: Any = None
-        self.task: Any = None
-
-    def __enter__(self) -> _GridBars:
-        self.progress.start()
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.progress.stop()
-
-    def planned(self, cells: list[Any], todo: list[Any]) -> None:
-        done = len(cells) - len(todo)
-        self.overall = self.progress.add_task(f"grid ({done} of {len(cells)} done)",
-                                              total=len(cells), completed=done)
-
-    def started(self, cell: Any, total: int) -> None:
-        self.task = self.progress.add_task(f"{cell.env} {cell.agent} seed {cell.seed}",
-                                           total=total)
-
-    def advanced(self, cell: Any, done: int, total: int) -> None:
-        self.progress.update(self.task, completed=done, total=total)
-
-    def finished(self, cell: Any) -> None:
-        self.progress.remove_task(self.task)
-        self.progress.advance(self.overall)
-
-
-def _stop_on_sigterm() -> None:
-    """SIGTERM (``kill``, a cluster scheduler's preemption) stops training like Ctrl-C:
-    the last finished update is checkpointed and the command exits 130."""
-    import signal
-    import threading
-
-    def handler(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt
-
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, handler)
+    show.print_compare(result, html, size, json_)
 
 
 def main() -> None:
     """Console-script entry point."""
-    _stop_on_sigterm()
+    from vlmagent.ppo.runio import sigterm_as_ctrl_c
+
+    sigterm_as_ctrl_c()
     app(prog_name="vlmagent")
 
 

@@ -8,6 +8,11 @@ checkpoints, and the stop signals. Where each file goes is :class:`~vlmagent.run
   exact.
 - :class:`StopSignals`: SIGINT / SIGTERM set a flag that the loop reads between updates;
   the run then saves its last finished update. A second signal stops at once.
+- :func:`sigterm_as_ctrl_c`: outside that loop SIGTERM is Ctrl-C too (the CLI's entry point
+  installs it; a command stopped by either prints one line and exits 130).
+
+Light to import (torch inside the functions that need it): the CLI's entry point imports
+this module before every command, ``vlmagent --help`` included.
 """
 
 from __future__ import annotations
@@ -21,13 +26,11 @@ import threading
 from pathlib import Path
 from typing import Any
 
-import torch
 from safetensors import SafetensorError
 
 from vlmagent.checkpoint import save_checkpoint
 from vlmagent.errors import VlmAgentError
 from vlmagent.fileio import json_safe, write_error, write_text_atomic
-from vlmagent.ppo.distributed import any_process
 from vlmagent.provenance import provenance
 from vlmagent.rundir import RunDir
 
@@ -199,6 +202,8 @@ class Checkpoints:
 
     def save(self, path: Path, counters: dict[str, int], optimizer: Any, scheduler: Any,
              rank_states: list[dict[str, Any]]) -> Path:
+        import torch
+
         state = {
             "version": STATE_VERSION,
             **counters,
@@ -265,6 +270,8 @@ class StopSignals:
 
     def agreed(self, world: int) -> bool:
         """Whether any process was asked to stop (every process calls this together)."""
+        from vlmagent.ppo.distributed import any_process
+
         return any_process(self.requested, world)
 
     def __enter__(self) -> StopSignals:
@@ -277,3 +284,12 @@ class StopSignals:
         for sig, old in self._old.items():
             signal.signal(sig, old)
         self._old.clear()
+
+
+def sigterm_as_ctrl_c() -> None:
+    """For the rest of the process, SIGTERM (``kill``, a cluster scheduler's preemption)
+    does what Ctrl-C does: it raises KeyboardInterrupt (Python's own SIGINT handler), and
+    inside a :class:`StopSignals` block it requests a stop like SIGINT. Main thread only,
+    like :class:`StopSignals` (elsewhere a handler cannot be installed)."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, signal.default_int_handler)
