@@ -99,6 +99,7 @@ class RowTokens:
 
 from vlmagent.models.families import get_family  # noqa: E402
 from vlmagent.models.families import text_config as _text_config  # noqa: E402
+from vlmagent.models.rows import shared_prefix_length  # noqa: E402
 
 
 def _vision_config(config: Any) -> Any:
@@ -172,9 +173,7 @@ def estimate_row_tokens(family: str, config: Any, state_prompt: str, action_prom
 def encoded_row_tokens(enc: Any, family: str, config: Any, image_size: int,
                        use_image: bool = True) -> RowTokens:
     """Exact token counts of the first state of an :class:`~vlmagent.scoring.EncodedStates`
-    (the prefix as :meth:`~vlmagent.scoring.ActionScorer._score_prefix` packs it)."""
-    from vlmagent.scoring import shared_prefix_length
-
+    (the prefix as :mod:`vlmagent.scoring.packing` packs it)."""
     plen = shared_prefix_length(enc, 0)
     seqs = enc.seqs[0]
     _, vis, cross = image_tokens(family, config, image_size) if use_image else (0, 0, 0)
