@@ -225,9 +225,9 @@ def check_throughput(work: Path) -> dict[str, Any]:
 
 
 def _dry_run_estimate(model_dir: Path, mode: str, config: Any) -> float | None:
+    from vlmagent.agents.dry_run import dry_run_report
     from vlmagent.agents.vlm import VLMConfig
     from vlmagent.envs import action_names
-    from vlmagent.models import dry_run_report
 
     # The same minibatch as the run it is compared with (one minibatch's forward and
     # backward is the peak of an update).

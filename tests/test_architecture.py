@@ -23,7 +23,6 @@ MAX_MODULE_LINES = 500
 LONG_MODULES_BEING_SPLIT = {
     "viewer.py",
     "pretrain/corpus.py",
-    "agents/vlm.py",
 }
 
 

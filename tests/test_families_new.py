@@ -17,7 +17,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from vlmagent.agents.vlm import ValueHead
+from vlmagent.agents.heads import ValueHead
 from vlmagent.cli import app
 from vlmagent.errors import VlmAgentError
 from vlmagent.models.families import family_for_model_type

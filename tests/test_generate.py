@@ -338,7 +338,7 @@ def test_the_dry_run_counts_the_written_tokens(tiny_model_dir, tmp_path, process
     import shutil
 
     from vlmagent.agents.config import VLMConfig
-    from vlmagent.agents.vlm import dry_run_report
+    from vlmagent.agents.dry_run import dry_run_report
 
     model = tiny_model_dir("qwen2_5_vl")
     if not processor_on_disk:

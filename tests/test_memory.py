@@ -17,7 +17,8 @@ import shutil
 import pytest
 import torch
 
-from vlmagent.agents.vlm import VLMAgent, VLMConfig, dry_run_report
+from vlmagent.agents.dry_run import dry_run_report
+from vlmagent.agents.vlm import VLMAgent, VLMConfig
 from vlmagent.envs import action_names, make_env
 from vlmagent.models.memory import ACTIVATION_KEYS, peak_train_bytes, saved_for_backward
 from vlmagent.testing.observations import random_walk

@@ -9,7 +9,9 @@ import time
 import pytest
 import torch
 
-from vlmagent.agents.vlm import ValueHead, VLMConfig, dry_run_report
+from vlmagent.agents.dry_run import dry_run_report
+from vlmagent.agents.heads import ValueHead
+from vlmagent.agents.vlm import VLMConfig
 from vlmagent.errors import VlmAgentError
 from vlmagent.models.families import FAMILIES, family_for_model_type
 from vlmagent.models.loading import load_model

@@ -8,13 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from vlmagent.agents.vlm import (
-    POLICY_HEAD_FILE,
-    VLMAgent,
-    VLMConfig,
-    mixed_logits,
-    policy_head_parameters,
-)
+from vlmagent.agents.heads import POLICY_HEAD_FILE, mixed_logits, policy_head_parameters
+from vlmagent.agents.vlm import VLMAgent, VLMConfig
 from vlmagent.errors import VlmAgentError
 
 ACTIONS = ["move forward", "pick up", "move left", "move right", "move back"]

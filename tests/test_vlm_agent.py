@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from vlmagent.agents.vlm import VALUE_HEAD_FILE, VLMAgent, VLMConfig
+from vlmagent.agents.heads import VALUE_HEAD_FILE
+from vlmagent.agents.vlm import VLMAgent, VLMConfig
 from vlmagent.errors import VlmAgentError
 from vlmagent.scoring import ActionScorer
 

@@ -238,7 +238,7 @@ def _dry_run(env: str, env_opts: dict[str, Any], opts: dict[str, Any], json_: bo
              minibatch_size: int | None = None) -> None:
     """Parameter counts and the peak training memory estimate (for one PPO minibatch of
     ``minibatch_size`` states on ``env``'s prompts; the default preset's without it)."""
-    from vlmagent.agents.vlm import dry_run_report
+    from vlmagent.agents.dry_run import dry_run_report
     from vlmagent.envs import action_names
 
     report = dry_run_report(VLMConfig(**opts), len(action_names(env, **env_opts)), env=env,

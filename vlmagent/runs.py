@@ -88,7 +88,7 @@ def cnn_dry_run_report(
     env: str, env_options: dict[str, Any], options: dict[str, Any], seed: int
 ) -> dict[str, Any]:
     """The CNN agent's parameter counts and fp32 weight bytes (the VLM's ``--dry-run``
-    report has the same keys; see :func:`vlmagent.agents.vlm.dry_run_report`)."""
+    report has the same keys; see :func:`vlmagent.agents.dry_run.dry_run_report`)."""
     policy = build_agent("cnn", env, env_options, options, seed)
     n = sum(p.numel() for p in policy.parameters())
     return {

@@ -17,9 +17,7 @@ logits, and the value head's estimate. Departures from a textbook actor-critic:
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import hashlib
-import math
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import asdict
@@ -32,12 +30,18 @@ from torch import nn
 
 from vlmagent.agents.base import Agent, Obs
 from vlmagent.agents.config import VLMConfig
+from vlmagent.agents.heads import (
+    POLICY_HEAD_FILE,
+    VALUE_HEAD_FILE,
+    PolicyHead,
+    ValueHead,
+    mixed_logits,
+)
 from vlmagent.errors import VlmAgentError
 from vlmagent.models.loading import LoadedModel, load_model
 from vlmagent.prompts import PromptBuilder
 from vlmagent.scoring import ActionScorer, EncodedStates, merge_encoded
 
-VALUE_HEAD_FILE = "value_head.safetensors"
 #: States whose encodings the agent keeps (two PPO rollouts of the paper's 4 x 128).
 ENCODE_CACHE_SIZE = 1024
 #: What the policy's logits are, per ``action_norm``.
@@ -65,67 +69,6 @@ def pixels_to_image(pixel_values: torch.Tensor, image_processor: Any) -> np.ndar
              if getattr(image_processor, "do_rescale", True) else 1 / 255)
     x = (x / scale).round().clamp(0, 255).to(torch.uint8)
     return x.permute(1, 2, 0).numpy()
-
-
-def value_head_parameters(hidden: int) -> int:
-    """Parameter count of :class:`ValueHead` (without building it)."""
-    return hidden * 1024 + 1024 + 1024 * 512 + 512 + 512 + 1
-
-
-class ValueHead(nn.Module):
-    """hidden -> 1024 -> 512 -> 1, fp32."""
-
-    def __init__(self, hidden: int) -> None:
-        super().__init__()
-        self.net = nn.Sequential(
-            nn.Linear(hidden, 1024), nn.Tanh(), nn.Linear(1024, 512), nn.Tanh(),
-            nn.Linear(512, 1),
-        )
-
-    def forward(self, h: torch.Tensor) -> torch.Tensor:
-        return self.net(h.float()).squeeze(-1)
-
-
-#: Width of :class:`PolicyHead`'s hidden layer.
-POLICY_HEAD_WIDTH = 256
-POLICY_HEAD_FILE = "policy_head.safetensors"
-
-
-def policy_head_parameters(hidden: int, num_actions: int) -> int:
-    """Parameter count of :class:`PolicyHead` (without building it)."""
-    return hidden * POLICY_HEAD_WIDTH + POLICY_HEAD_WIDTH + (POLICY_HEAD_WIDTH + 1) * num_actions
-
-
-class PolicyHead(nn.Module):
-    """hidden -> 256 -> one logit per action, fp32; the last layer starts at zero, so the
-    head adds nothing until it is trained (the untrained policy is the zero-shot one)."""
-
-    def __init__(self, hidden: int, num_actions: int) -> None:
-        super().__init__()
-        self.net = nn.Sequential(nn.Linear(hidden, POLICY_HEAD_WIDTH), nn.Tanh(),
-                                 nn.Linear(POLICY_HEAD_WIDTH, num_actions))
-        nn.init.zeros_(self.net[-1].weight)
-        nn.init.zeros_(self.net[-1].bias)
-
-    def forward(self, h: torch.Tensor) -> torch.Tensor:
-        return self.net(h.float())
-
-
-def mixed_logits(scores: torch.Tensor, head: torch.Tensor, mix: float, floor: float = 0.0
-                 ) -> torch.Tensor:
-    """The policy's logits (B, A) from the Eq. 1 scores and the head's logits (both (B, A)):
-    ``scores + head`` (mix 0), else the log of the mixture
-    ``(1 - mix) softmax(scores + head) + mix softmax(head)``: the head's own softmax keeps
-    every action's probability at least ``mix / A`` at the start and gets the gradient of
-    actions the scores make all but impossible (a prior that is wrong). ``floor`` > 0 first
-    raises every score to at least the state's best minus ``floor``."""
-    if floor > 0:
-        scores = torch.maximum(scores, scores.max(-1, keepdim=True).values - floor)
-    residual = scores + head
-    if mix == 0:
-        return residual
-    return torch.logaddexp(math.log1p(-mix) + residual.log_softmax(-1),
-                           math.log(mix) + head.log_softmax(-1))
 
 
 class VLMAgent(Agent):
@@ -383,163 +326,3 @@ class VLMAgent(Agent):
             "chat_template": self.prompts.describe()["chat_template"],
             "hidden_size": self.scorer.hidden_size,
         }
-
-
-def dry_run_report(cfg: VLMConfig, num_actions: int, *, env: str = "fetch",
-                   env_options: dict[str, Any] | None = None,
-                   minibatch_size: int | None = None) -> dict[str, Any]:
-    """Parameter counts and estimated peak training memory of the agent ``cfg`` describes,
-    without weights.
-
-    Works on a directory holding only ``config.json``: the model is built on the meta
-    device (accelerate's ``init_empty_weights``), so nothing is downloaded or allocated.
-    ``weight_bytes`` = base weights at the chosen quantization (see
-    :func:`vlmagent.models.quant.weight_bytes`) + LoRA and value head in fp32.
-    ``peak_train_bytes`` and its terms are :mod:`vlmagent.models.memory`'s model of one
-    PPO minibatch's forward and backward on env ``env``'s first observation (its prompt;
-    tokenized by the model's own processor when that is on disk, else estimated);
-    ``minibatch_size`` defaults to the ``default`` VLM preset's
-    ``num_envs * num_steps / num_minibatches``. ``num_actions`` does not change the
-    parameter counts (the policy has no per-action weights).
-    """
-    from accelerate import init_empty_weights
-    from transformers import AutoModelForCausalLM, AutoModelForImageTextToText
-
-    from vlmagent.models import memory
-    from vlmagent.models.families import family_for_model_type
-    from vlmagent.models.loading import load_config
-    from vlmagent.models.lora import apply_lora, count_lora_parameters, lora_parameters
-    from vlmagent.models.quant import resolve_device, resolve_dtype, resolve_quantize, weight_bytes
-    from vlmagent.ppo.config import preset
-
-    config, source, _ = load_config(cfg.model, trust_remote_code=cfg.trust_remote_code)
-    family = family_for_model_type(getattr(config, "model_type", None))
-    dev = resolve_device(cfg.device) if cfg.device != "auto" else resolve_device("auto")
-    dtype = resolve_dtype(cfg.dtype, dev)
-    quant = resolve_quantize(cfg.quantize, dev)
-    cls = AutoModelForImageTextToText if family.is_vlm else AutoModelForCausalLM
-    with init_empty_weights():
-        base = cls.from_config(config, trust_remote_code=cfg.trust_remote_code)
-    # Built under init_empty_weights, tied input/output embeddings stay two tensors
-    # (transformers 5.27; its patched register_parameter copies the shared one): tie them
-    # outside it, as from_pretrained does, or a tied model (Qwen2.5-VL-3B, Gemma 3) counts
-    # its embedding twice.
-    base.tie_weights()
-    with init_empty_weights():
-        base_params = sum(p.numel() for p in base.parameters())
-        base_bytes = weight_bytes(base, quant, dtype)
-        peft_model = apply_lora(base, family, r=cfg.lora_r, alpha=cfg.lora_alpha,
-                                dropout=cfg.lora_dropout, targets=cfg.lora_targets,
-                                layers=cfg.lora_layers)
-        lora = count_lora_parameters(peft_model)
-        lora_tensors = len(lora_parameters(peft_model))
-    from vlmagent.models.families import text_config, text_hidden_size
-    from vlmagent.scoring import value_input_size
-
-    text_cfg = text_config(config)
-    hidden = text_hidden_size(config)
-    value = value_head_parameters(value_input_size(hidden, cfg.value_input))
-    if minibatch_size is None:
-        ppo = preset("default", "vlm")
-        minibatch_size = ppo.batch_size // ppo.num_minibatches
-    if minibatch_size < 1:
-        raise VlmAgentError(f"the minibatch size must be at least 1, not {minibatch_size}")
-    rows = _dry_run_rows(cfg, config, family, peft_model, source, env, dict(env_options or {}))
-    # 4-bit computes in bf16 (quantization_config); 8-bit in the load dtype.
-    compute = torch.empty((), dtype=dtype).element_size()
-    sliding = ("sliding_attention" in set(getattr(text_cfg, "layer_types", None) or ())
-               and bool(getattr(text_cfg, "sliding_window", None)))
-    from vlmagent.models.layers import adapter_start, decoder_layers
-
-    hf = peft_model.get_base_model()
-    start = adapter_start(hf, decoder_layers(hf)) if cfg.scoring == "prefix" else 0
-    terms = memory.activation_estimate(
-        family.name, config, rows, memory.lora_sites(peft_model), minibatch_size, compute,
-        mode=cfg.scoring, sliding_window=sliding, from_layer=start,
-    )
-    report: dict[str, Any] = {
-        "family": family.name,
-        "model": source,
-        "base_params": base_params,
-        "total_params": base_params + lora + value,
-        "trainable_params": lora + value,
-        "lora_params": lora,
-        "value_head_params": value,
-        "weight_bytes": base_bytes + 4 * (lora + value),
-        "quantize": quant,
-        "dtype": str(dtype).replace("torch.", ""),
-        "num_actions": num_actions,
-        "scoring": cfg.scoring,
-        "policy": cfg.policy,
-        # The generating policy's rows: the prompt, then max_new_tokens written ones.
-        "generated_tokens": int(cfg.max_new_tokens) if cfg.policy == "generate" else 0,
-        "minibatch_size": minibatch_size,
-        "row_tokens": rows.packed if cfg.scoring == "prefix" else sum(rows.full),
-        "prefix_tokens": rows.prefix,
-        "scored_tokens": sum(rows.scored),
-        "token_count": rows.source,
-        **memory.optimizer_terms(lora + value, lora_tensors + VALUE_HEAD_TENSORS),
-        **terms,
-    }
-    report["activation_bytes"] = sum(report[k] for k in memory.ACTIVATION_KEYS)
-    report["peak_train_bytes"] = memory.peak_train_bytes(report)
-    report["memory_exact"] = "weight_bytes grad_bytes optimizer_bytes"
-    report["memory_estimated"] = "activation_bytes logit_bytes logit_transient_bytes"
-    return report
-
-
-#: Parameter tensors of :class:`ValueHead` (three Linear layers' weights and biases).
-VALUE_HEAD_TENSORS = 6
-
-
-def _dry_run_rows(cfg: VLMConfig, config: Any, family: Any, peft_model: Any, source: str,
-                  env: str, env_options: dict[str, Any]) -> Any:
-    """Token counts of one state row for env ``env``'s first observation: exact from the
-    model's processor when it is on disk (never downloaded), else estimated."""
-    from vlmagent.envs import action_names, make_env
-    from vlmagent.models import memory
-    from vlmagent.models.loading import _load_processor
-
-    actions = action_names(env, **env_options)
-    image_size = int(env_options.get("image_size", 224))
-    environment = make_env(env, **env_options)
-    try:
-        obs, _ = environment.reset(seed=0)
-    finally:
-        environment.close()
-    use_image = bool(cfg.use_image and family.is_vlm)
-    try:
-        from transformers import AutoProcessor, AutoTokenizer
-
-        auto = AutoProcessor if family.is_vlm else AutoTokenizer
-        processor = _load_processor(auto, family, source, True, cfg.trust_remote_code)
-    except (OSError, ValueError, KeyError, TypeError, ImportError, AttributeError):
-        processor = None
-    if processor is not None and hasattr(getattr(processor, "tokenizer", processor), "get_vocab"):
-        prompts = PromptBuilder(processor, family, state_template=cfg.state_template,
-                                action_template=cfg.action_template, use_image=cfg.use_image,
-                                use_text=cfg.use_text)
-        scorer = ActionScorer(peft_model, processor, family, prompts, mode=cfg.scoring)
-        images = np.asarray(obs["image"])[None] if use_image else None
-        if cfg.policy == "generate":
-            gen = prompts.generation_prompt(obs["text"], actions, cfg.instruction)
-            enc = scorer.encode_generation(images, [gen])
-            enc = scorer.with_continuations(enc, [[0] * int(cfg.max_new_tokens)])
-        else:
-            enc = scorer.encode(images, [obs["text"]], actions)
-        return memory.encoded_row_tokens(enc, family.name, config, image_size, use_image)
-    state = (cfg.state_template.format(obs["text"]) if cfg.use_text
-             else cfg.state_template.replace("{}", ""))
-    if cfg.policy == "generate":
-        # One continuation: the longest output the policy may write, every token scored.
-        from vlmagent.answers import instruction
-
-        rows = memory.estimate_row_tokens(
-            family.name, config, f"{state} {instruction(actions, cfg.instruction)}", [""],
-            ["x"], image_size, use_image)
-        n = int(cfg.max_new_tokens)
-        return dataclasses.replace(rows, continuations=[n], scored=[n])
-    return memory.estimate_row_tokens(
-        family.name, config, state, [cfg.action_template.format(a) for a in actions], actions,
-        image_size, use_image,
-    )

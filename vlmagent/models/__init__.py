@@ -4,7 +4,7 @@
 
 Kept import-light (the CLI imports it): everything is re-exported lazily. (The VLM
 agent's ``--dry-run`` report, which builds on these, is
-:func:`vlmagent.agents.vlm.dry_run_report`: the agent imports the models, not the other
+:func:`vlmagent.agents.dry_run.dry_run_report`: the agent imports the models, not the other
 way round.)
 """
 

@@ -286,7 +286,7 @@ def pretrain(
     if value_head is not None:
         from safetensors.torch import save_file
 
-        from vlmagent.agents.vlm import VALUE_HEAD_FILE
+        from vlmagent.agents.heads import VALUE_HEAD_FILE
 
         save_file({k: v.detach().contiguous() for k, v in value_head.state_dict().items()},
                   str(out_dir / VALUE_HEAD_FILE))
@@ -312,7 +312,7 @@ def _value_head(cfg: PretrainConfig, model: Any) -> Any:
     model's own when it ships one), or None with ``value_coef`` 0."""
     if cfg.value_coef <= 0:
         return None
-    from vlmagent.agents.vlm import VALUE_HEAD_FILE, ValueHead
+    from vlmagent.agents.heads import VALUE_HEAD_FILE, ValueHead
 
     head = ValueHead(int(model.config.hidden_size))
     path = Path(cfg.init) / VALUE_HEAD_FILE if cfg.init else None

@@ -1,0 +1,76 @@
+"""The VLM agent's trainable heads beside the LoRA adapters: the value head (critic) and
+the residual policy head (``--policy-head``), and how the head's logits join Eq. 1's."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+VALUE_HEAD_FILE = "value_head.safetensors"
+POLICY_HEAD_FILE = "policy_head.safetensors"
+#: Parameter tensors of :class:`ValueHead` (three Linear layers' weights and biases) and
+#: of :class:`PolicyHead` (two).
+VALUE_HEAD_TENSORS = 6
+POLICY_HEAD_TENSORS = 4
+
+
+def value_head_parameters(hidden: int) -> int:
+    """Parameter count of :class:`ValueHead` (without building it)."""
+    return hidden * 1024 + 1024 + 1024 * 512 + 512 + 512 + 1
+
+
+class ValueHead(nn.Module):
+    """hidden -> 1024 -> 512 -> 1, fp32."""
+
+    def __init__(self, hidden: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(hidden, 1024), nn.Tanh(), nn.Linear(1024, 512), nn.Tanh(),
+            nn.Linear(512, 1),
+        )
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        return self.net(h.float()).squeeze(-1)
+
+
+#: Width of :class:`PolicyHead`'s hidden layer.
+POLICY_HEAD_WIDTH = 256
+
+
+def policy_head_parameters(hidden: int, num_actions: int) -> int:
+    """Parameter count of :class:`PolicyHead` (without building it)."""
+    return hidden * POLICY_HEAD_WIDTH + POLICY_HEAD_WIDTH + (POLICY_HEAD_WIDTH + 1) * num_actions
+
+
+class PolicyHead(nn.Module):
+    """hidden -> 256 -> one logit per action, fp32; the last layer starts at zero, so the
+    head adds nothing until it is trained (the untrained policy is the zero-shot one)."""
+
+    def __init__(self, hidden: int, num_actions: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(hidden, POLICY_HEAD_WIDTH), nn.Tanh(),
+                                 nn.Linear(POLICY_HEAD_WIDTH, num_actions))
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        return self.net(h.float())
+
+
+def mixed_logits(scores: torch.Tensor, head: torch.Tensor, mix: float, floor: float = 0.0
+                 ) -> torch.Tensor:
+    """The policy's logits (B, A) from the Eq. 1 scores and the head's logits (both (B, A)):
+    ``scores + head`` (mix 0), else the log of the mixture
+    ``(1 - mix) softmax(scores + head) + mix softmax(head)``: the head's own softmax keeps
+    every action's probability at least ``mix / A`` at the start and gets the gradient of
+    actions the scores make all but impossible (a prior that is wrong). ``floor`` > 0 first
+    raises every score to at least the state's best minus ``floor``."""
+    if floor > 0:
+        scores = torch.maximum(scores, scores.max(-1, keepdim=True).values - floor)
+    residual = scores + head
+    if mix == 0:
+        return residual
+    return torch.logaddexp(math.log1p(-mix) + residual.log_softmax(-1),
+                           math.log(mix) + head.log_softmax(-1))
