@@ -64,7 +64,7 @@ class PretrainConfig:
     vocab_size: int = 4096
     """Largest BPE vocabulary (special tokens included); training stops earlier when no
     merge is left."""
-    tokenizer_split: str = "phrases"
+    tokenizer_split: str = "concepts"
     """How the tokenizer cuts text before merging: ``words`` (a token never crosses a
     space) or ``phrases`` (merges cross spaces inside a phrase; about half the tokens per
     state); see :data:`vlmagent.testing.tiny.TOKENIZER_SPLITS`."""
