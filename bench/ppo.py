@@ -204,6 +204,7 @@ def vlm(steps: int, size: str) -> dict:
 
 def split_child(env: str, lora_layers: int, steps: int) -> dict:
     """One default-preset VLM run of the bundled model in this process, timed by phase."""
+    import vlmagent.ppo.rollout as rollout
     import vlmagent.ppo.trainer as trainer
     from vlmagent import runs
 
@@ -218,7 +219,8 @@ def split_child(env: str, lora_layers: int, steps: int) -> dict:
                 spent[name] += time.perf_counter() - t0
         return wrapper
 
-    trainer.collect_rollout = timed("rollout", trainer.collect_rollout)
+    # The fragment source imports collect_rollout from its module when it collects.
+    rollout.collect_rollout = timed("rollout", rollout.collect_rollout)
     trainer.ppo_update = timed("update", trainer.ppo_update)
     config = runs.ppo_config("vlm", "default", {"total_steps": steps, "final_eval_episodes": 0})
     options = runs.agent_options("vlm", "default", {"lora_layers": lora_layers})

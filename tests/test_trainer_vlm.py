@@ -104,3 +104,18 @@ def test_vlm_resume_after_ctrl_c_is_exact(tiny_idefics, tmp_path):
     b = rebuild_agent(tmp_path / "run" / "final").action_probs(obs)
     assert torch.equal(a, b)
     assert np.isfinite(metric_lines(tmp_path / "run")[-1]["value_loss"])
+
+
+def test_a_run_rebuilt_from_its_description_starts_from_its_first_weights(tiny_idefics):
+    """``train --resume`` of a run stopped before its first checkpoint rebuilds the agent
+    from config.json's description with the run's seed (vlmagent.agents.build_agent): the
+    same LoRA adapters and heads as the run as first started, whatever ran before."""
+    from vlmagent.agents import build_agent
+
+    fresh = build_agent("vlm", ENV, OPTIONS, {"model": str(tiny_idefics), "lora_r": 4}, 7)
+    torch.manual_seed(123)
+    again = build_agent(json.loads(json.dumps(fresh.describe())), ENV, OPTIONS, seed=7)
+    named = dict(again.named_parameters())
+    assert named.keys() == dict(fresh.named_parameters()).keys()
+    for name, p in fresh.named_parameters():
+        assert torch.equal(p, named[name]), name

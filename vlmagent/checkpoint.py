@@ -29,10 +29,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from safetensors import SafetensorError
-
 from vlmagent import __version__
-from vlmagent.errors import VlmAgentError
+from vlmagent.errors import VlmAgentError, first_line
 
 FORMAT_VERSION = 1
 INFO_FILE = "vlmagent.json"
@@ -75,12 +73,7 @@ class Checkpoint:
                     f"cannot read {path}: it is not a vlmagent trainer state (damaged, or "
                     "holding objects other than tensors and plain data); it was not loaded"
                 ) from None
-            raise VlmAgentError(f"cannot read {path}: {_first_line(exc)}") from None
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
+            raise VlmAgentError(f"cannot read {path}: {first_line(exc)}") from None
 
 
 def _fsync_tree(root: Path) -> None:
@@ -190,7 +183,7 @@ def load_checkpoint(directory: Path) -> Checkpoint:
     try:
         info = json.loads(info_path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise VlmAgentError(f"{info_path} is not valid JSON: {_first_line(exc)}") from None
+        raise VlmAgentError(f"{info_path} is not valid JSON: {first_line(exc)}") from None
     if not isinstance(info, dict):
         raise VlmAgentError(f"{info_path} is malformed: expected a JSON object")
     version = info.get("format_version")
@@ -208,59 +201,11 @@ def load_checkpoint(directory: Path) -> Checkpoint:
     return Checkpoint(path=path, info=info)
 
 
-def _agent_class(kind: str) -> Any:
-    from vlmagent.agents import agent_kind
-
-    return agent_kind(kind, "agent kind").load_class()
-
-
 def rebuild_agent(directory: Path | Checkpoint) -> Any:
-    """Rebuild the agent a checkpoint was saved from, with its trained weights."""
+    """Rebuild the agent a checkpoint was saved from, with its trained weights
+    (:func:`vlmagent.agents.build_agent` from the checkpoint's description and weights)."""
+    from vlmagent.agents import build_agent
+
     ckpt = directory if isinstance(directory, Checkpoint) else load_checkpoint(directory)
-    agent = agent_from_description(ckpt.agent_description, ckpt.info.get("env"),
-                                   ckpt.info.get("env_options"), origin=ckpt.path)
-    try:
-        agent.load_weights(ckpt.path)
-    except (OSError, KeyError, ValueError, TypeError, RuntimeError, SafetensorError) as exc:
-        # SafetensorError: a truncated or damaged weight file.
-        raise VlmAgentError(
-            f"cannot rebuild the agent from {ckpt.path}: {_first_line(exc)}"
-        ) from None
-    return agent
-
-
-def agent_from_description(description: dict[str, Any], env: str | None,
-                           env_options: dict[str, Any] | None, *, origin: Path) -> Any:
-    """A new agent (initial weights) built from ``Agent.describe()`` output.
-
-    Agent classes with a ``from_description(dict)`` constructor rebuild from the
-    description alone; the others go through :func:`vlmagent.agents.make_agent` with the
-    env and env options, and as options the description's ``config`` dict if it has one,
-    else its other keys. ``origin`` names the file or folder in error messages.
-    """
-    kind = str(description["kind"])
-    cls = _agent_class(kind)
-    try:
-        if hasattr(cls, "from_description"):
-            agent = cls.from_description(description)
-        else:
-            from vlmagent.agents import make_agent
-
-            # A description's "config" holds the agent's constructor options when it has
-            # one (the VLM's VLMConfig); otherwise its other keys are the options.
-            options = description.get("config")
-            if not isinstance(options, dict):
-                options = {
-                    k: v for k, v in description.items() if k not in ("kind", "action_names")
-                }
-            agent = make_agent(kind, env=env, env_options=env_options, **options)
-    except VlmAgentError:
-        raise
-    except (OSError, KeyError, ValueError, TypeError, RuntimeError) as exc:
-        raise VlmAgentError(f"cannot rebuild the agent from {origin}: {_first_line(exc)}") from None
-    if list(agent.action_names) != list(description["action_names"]):
-        raise VlmAgentError(
-            f"{origin} was trained with actions {description['action_names']}, "
-            f"the rebuilt agent has {agent.action_names}"
-        )
-    return agent
+    return build_agent(ckpt.agent_description, ckpt.info.get("env"),
+                       ckpt.info.get("env_options"), weights=ckpt.path)

@@ -21,7 +21,9 @@ from typing import Annotated, Any, TypeVar
 import typer
 
 from vlmagent import console as show
+from vlmagent.agents import kind_options
 from vlmagent.agents.config import CNNConfig, VLMConfig
+from vlmagent.agents.lineup import DEFAULT_GRID_AGENTS, kinds, policy_help
 from vlmagent.envs.config import EnvConfig
 from vlmagent.errors import VlmAgentError
 from vlmagent.ppo.config import PPOConfig
@@ -119,6 +121,10 @@ HtmlOpt = Annotated[Path | None, typer.Option(
     "(log-likelihoods for a VLM), value, reward. Arrow keys move between steps.")]
 
 
+def _one_of(names: tuple[str, ...]) -> str:
+    return " or ".join(repr(n) for n in names)
+
+
 def env_options(given: dict[str, Any]) -> dict[str, Any]:
     """The env options of a command: the given ones, the rest at their defaults."""
     return EnvConfig.from_options(given).to_options()
@@ -206,22 +212,22 @@ def zeroshot(
     if episodes < 1:
         raise VlmAgentError(f"--episodes must be >= 1, not {episodes}")
     _check_html(html)
-    if agent not in ("vlm", "random"):
-        raise VlmAgentError(f"--agent must be 'vlm' or 'random' for zeroshot, not {agent!r}")
+    if agent not in kinds(trains=False):
+        raise VlmAgentError(f"--agent must be {_one_of(kinds(trains=False))} for zeroshot, "
+                            f"not {agent!r}")
     _, env = resolve(env)
     env_opts = env_options(env_opts)
-    opts = vlm if agent == "vlm" else {}
+    opts = kind_options(agent, {VLM_OPTIONS.name: vlm})
     if dry_run:
         if agent != "vlm":
             raise VlmAgentError("--dry-run describes a VLM; use it with --agent vlm")
         _dry_run(env, env_opts, opts, json_)
         return
     from vlmagent import runs
-    from vlmagent.agents import make_agent
 
     console = show.make_console()
     with show.loading(console, "model", json_ or agent != "vlm"):
-        policy = make_agent(agent, env=env, env_options=env_opts, **opts)
+        policy = runs.build_agent(agent, env, env_opts, opts)
     name = runs.run_name(agent, runs.agent_policy(policy))
     out = out or runs.default_run_dir("zeroshot", env, name, seed)
     with show.episode_progress(env, episodes, quiet=json_) as on_episode:
@@ -299,14 +305,15 @@ def train(
                                             html=html)
         _finish_training(result, json_)
         return
-    if agent not in ("vlm", "cnn"):
-        raise VlmAgentError(f"--agent must be 'vlm' or 'cnn', not {agent!r}")
+    if agent not in kinds(trains=True):
+        raise VlmAgentError(f"--agent must be {_one_of(kinds(trains=True))}, not {agent!r}")
     from vlmagent.envs import resolve
 
     _, env = resolve(env)
     env_opts = env_options(env_opts)
     config = runs.ppo_config(agent, preset, ppo)
-    opts = runs.agent_options(agent, preset, vlm) if agent == "vlm" else cnn
+    opts = runs.agent_options(agent, preset,
+                              kind_options(agent, {VLM_OPTIONS.name: vlm, CNN_OPTIONS.name: cnn}))
     if dry_run:
         if agent == "vlm":
             _dry_run(env, env_opts, opts, json_,
@@ -405,9 +412,9 @@ def compare(
         typer.Option("--env", "-e", help="Run the grid on this env (repeat for several)."),
     ] = None,
     agents: Annotated[
-        str, typer.Option("--agents", help="Grid agents, comma-separated: vlm,zeroshot,cnn,random "
-                          "(vlm-gen, zeroshot-gen: the VLM with --policy generate).")
-    ] = "vlm,zeroshot,cnn,random",
+        str, typer.Option("--agents", help="Grid agents, comma-separated: "
+                          f"{','.join(DEFAULT_GRID_AGENTS)} ({policy_help()}).")
+    ] = ",".join(DEFAULT_GRID_AGENTS),
     seeds: Annotated[int, typer.Option("--seeds", help="Grid seeds per (env, agent).")] = 3,
     total_steps: Annotated[
         int, typer.Option("--total-steps", help="Grid: env steps per PPO run.")

@@ -28,13 +28,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
+from vlmagent.agents import kind_options
+from vlmagent.agents.lineup import GRID_AGENTS, GridAgent
 from vlmagent.errors import VlmAgentError
 from vlmagent.rundir import RunDir, has_result
-
-GRID_AGENTS = ("vlm", "zeroshot", "cnn", "random", "vlm-gen", "zeroshot-gen")
-#: Grid agents of the generating VLM policy (``--policy generate``): the same cells as
-#: ``vlm`` and ``zeroshot``, on the same seeds and evaluation episodes.
-GENERATING = ("vlm-gen", "zeroshot-gen")
 
 
 @dataclass(frozen=True)
@@ -47,21 +44,24 @@ class Cell:
     path: Path
 
     @property
+    def record(self) -> GridAgent:
+        """The cell's grid agent (:data:`~vlmagent.agents.lineup.GRID_AGENTS`)."""
+        return GRID_AGENTS[self.agent]
+
+    @property
     def kind(self) -> str:
         """The agent kind of the cell (``vlm`` for every VLM cell)."""
-        return "vlm" if self.agent.startswith(("vlm", "zeroshot")) else self.agent
+        return self.record.kind
 
     @property
     def policy(self) -> dict[str, str]:
         """The VLM policy option of the cell (``generate`` for the ``-gen`` agents)."""
-        return {"policy": "generate"} if self.agent in GENERATING else {}
+        return self.record.options
 
     @property
     def trains(self) -> bool:
         """PPO trains this cell's agent (``zeroshot`` is the VLM without training)."""
-        from vlmagent.agents import AGENTS
-
-        return not self.agent.startswith("zeroshot") and AGENTS[self.kind].trains
+        return self.record.trains
 
     @property
     def eval_path(self) -> Path:
@@ -123,7 +123,10 @@ def run_cell(
     state = cell.state()
     if state == "done":
         return None
-    vlm_opts = {**(vlm_options or {}), **({"model": model} if model else {}), **cell.policy}
+    # The options of the cell's kind: the VLM settings for a VLM cell, none for the others.
+    given = {"vlm": {**(vlm_options or {}), **({"model": model} if model else {}),
+                     **cell.policy}}
+    options = kind_options(cell.kind, given)
     if cell.trains:
         result = None
         if state == "resume":
@@ -136,16 +139,13 @@ def run_cell(
                 cell.kind, preset,
                 {**(ppo_overrides or {}), "total_steps": total_steps, "seed": cell.seed},
             )
-            options = {}
-            if cell.kind == "vlm":
-                options = runs.agent_options(cell.kind, preset, vlm_opts)
             result = runs.start_training(
                 cell.kind,
                 cell.env,
                 config,
                 cell.path,
                 env_options=env_opts,
-                agent_options=options,
+                agent_options=runs.agent_options(cell.kind, preset, options),
                 on_update=on_update,
             )
         if result is not None and result.interrupted:
@@ -157,10 +157,10 @@ def run_cell(
             env_options=dict(info.get("env_options") or env_opts), on_episode=on_episode,
             extra={"checkpoint": str(final.resolve()), "global_step": info.get("global_step")},
         ).row
-    kind = cell.kind
-    agent = runs.build_agent(kind, cell.env, env_opts, vlm_opts if kind == "vlm" else {}, cell.seed)
-    # Zero-shot is the VLM's starting policy (no adapters, no policy head or its mixture).
-    start = agent.starting_policy() if kind == "vlm" else None
+    agent = runs.build_agent(cell.kind, cell.env, env_opts, options, cell.seed)
+    # Zero-shot is the VLM's starting policy (no adapters, no policy head or its mixture);
+    # an agent without one (random) is evaluated as it is.
+    start = agent.starting_policy()
     with start if start is not None else contextlib.nullcontext():
         return runs.evaluate_to_result(
             agent, cell.env, cell.path, kind="zeroshot", episodes=episodes, seed=cell.seed,

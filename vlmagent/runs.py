@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from vlmagent.agents import build_agent
 from vlmagent.errors import VlmAgentError
 from vlmagent.evaluate import EpisodeStats
 from vlmagent.provenance import provenance
@@ -26,14 +27,20 @@ HTML_EPISODES = 5
 
 
 def run_name(kind: str, policy: str | None) -> str:
-    """The agent's part of a default run folder's name: the kind, ``vlm-gen`` for the
-    generating VLM policy (so its runs and results never share the scoring one's)."""
-    return f"{kind}-gen" if kind == "vlm" and policy == "generate" else kind
+    """The agent's part of a default run folder's name: its grid agent's
+    (:data:`~vlmagent.agents.lineup.GRID_AGENTS`; ``vlm-gen`` for the generating VLM
+    policy, so its runs and results never share the scoring one's), else the kind."""
+    from vlmagent.agents.lineup import grid_agent
+
+    record = grid_agent(kind, policy)
+    return record.run_name if record is not None else kind
 
 
 def agent_policy(agent: Any) -> str | None:
     """A VLM agent's policy (``score`` or ``generate``); None for the other agents."""
-    return agent.cfg.policy if agent.kind == "vlm" else None
+    from vlmagent.agents.lineup import recorded_policy
+
+    return recorded_policy(agent.describe())
 
 
 def default_run_dir(
@@ -71,17 +78,6 @@ def agent_options(agent_kind: str, preset_name: str, given: dict[str, Any]) -> d
     from vlmagent.ppo.config import preset_agent_options
 
     return {**preset_agent_options(preset_name, agent_kind), **given}
-
-
-def build_agent(
-    agent_kind: str, env: str, env_options: dict[str, Any], options: dict[str, Any], seed: int
-) -> Any:
-    """Seed every RNG, then build the agent (so its initial weights follow the seed)."""
-    from vlmagent.agents import make_agent
-    from vlmagent.seeding import seed_everything
-
-    seed_everything(seed)
-    return make_agent(agent_kind, env=env, env_options=env_options, seed=seed, **options)
 
 
 def cnn_dry_run_report(

@@ -126,8 +126,9 @@ class CNNAgent(Agent):
         }
 
     @classmethod
-    def from_description(cls, description: dict[str, Any]) -> CNNAgent:
-        """Rebuild (untrained) from :meth:`describe`'s dict."""
+    def from_description(cls, description: dict[str, Any], *, seed: int = 0) -> CNNAgent:
+        """Rebuild (untrained) from :meth:`describe`'s dict. ``seed`` is not used: the
+        initial weights follow the global RNG (:func:`vlmagent.agents.build_agent` seeds it)."""
         return cls(
             description["action_names"],
             image_size=int(description.get("image_size", CNNConfig.image_size)),

@@ -27,6 +27,7 @@ from typing import Any
 import torch
 
 from vlmagent.agents.base import Choice, Decision, Inspection, Obs
+from vlmagent.agents.config import VLMConfig
 from vlmagent.agents.vlm import VLMAgent
 from vlmagent.answers import normalize, parse_answer
 from vlmagent.errors import VlmAgentError
@@ -252,6 +253,11 @@ class VLMPolicies:
         return cls.agent_class(cfg.policy).from_config(cfg, action_names, seed=seed)
 
     @classmethod
-    def from_description(cls, description: dict[str, Any]) -> VLMAgent:
-        policy = (description.get("config") or {}).get("policy", "score")
-        return cls.agent_class(policy).from_description(description)
+    def from_description(cls, description: dict[str, Any], *, seed: int = 0) -> VLMAgent:
+        """Rebuild from ``describe()`` output (as :meth:`VLMAgent.from_description` does),
+        the heads initialised from ``seed`` as :meth:`from_config` initialises them, so an
+        agent rebuilt from a run's description starts where the run first started."""
+        if "config" not in description or "action_names" not in description:
+            raise VlmAgentError("the VLM agent description lacks 'config' or 'action_names'")
+        return cls.from_config(VLMConfig.from_dict(description["config"]),
+                               description["action_names"], seed=seed)

@@ -1,15 +1,18 @@
 """What a run is called, and where and in which colour its label is drawn.
 
 A label names an agent as the paper does (``VLM-PPO``, ``CNN-PPO``, ``VLM zero-shot``,
-``Random``; ``VLM-PPO (eval)`` / ``CNN-PPO (eval)`` for evaluated checkpoints). The
-loader makes labels, the grouping sorts by them and the figure colours them, so the
-vocabulary, its order and its colours live here, once.
+``Random``; ``VLM-PPO (eval)`` / ``CNN-PPO (eval)`` for evaluated checkpoints): each grid
+agent's label is its record's (:data:`vlmagent.agents.lineup.GRID_AGENTS`). The loader
+makes labels, the grouping sorts by them and the figure colours them, so how a run's
+label is found, the legend order and the colours live here, once.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from typing import Any
+
+from vlmagent.agents.lineup import grid_agent, recorded_policy
 
 # Legend order and colours of the paper's four agents; any other label comes after them
 # (alphabetically) and takes the next unused colour, so a label looks the same in every panel.
@@ -24,30 +27,35 @@ _KNOWN_LABELS = {
 _SPARE_COLOURS = ("tab:red", "tab:brown", "tab:pink", "tab:cyan", "black", "gold")
 
 
-def _agent_name(kind: str, policy: Any) -> str:
-    """``VLM``, or ``VLM-gen`` for the generating policy (``--policy generate``)."""
-    return kind.upper() + ("-gen" if policy == "generate" else "")
-
-
 def train_label(agent: Any, policy: Any = None) -> str:
-    """A train run's label from its config's ``agent`` (a dict, or just the kind)."""
+    """A train run's label from its config's ``agent`` (a dict, or just the kind): the
+    label of its grid agent (:data:`~vlmagent.agents.lineup.GRID_AGENTS`), ``KIND-PPO``
+    for a kind the grid does not train."""
     kind = agent.get("kind") if isinstance(agent, dict) else agent
     if not isinstance(kind, str) or not kind:
         return "unknown-PPO"
     if isinstance(agent, dict) and policy is None:
-        policy = (agent.get("config") or {}).get("policy")
-    return f"{_agent_name(kind, policy)}-PPO"
+        policy = recorded_policy(agent)
+    trained = grid_agent(kind, policy, trains=True)
+    return trained.label if trained is not None else f"{kind.upper()}-PPO"
 
 
 def result_label(result: dict[str, Any]) -> str:
-    """A ``result.json``'s label: random, an evaluated checkpoint, or a zero-shot agent."""
+    """A ``result.json``'s label: an evaluated checkpoint's is its train run's label plus
+    `` (eval)``, any other result's (zero-shot, random) its untrained grid agent's label
+    (``KIND zero-shot`` for a kind the grid has none of)."""
     agent = str(result.get("agent") or "unknown")
-    if agent == "random":
-        return "Random"
+    policy = result.get("policy")
     kind = result.get("kind") or ("eval" if result.get("checkpoint") else "zeroshot")
+    trained = grid_agent(agent, policy, trains=True)
+    if kind == "eval" and trained is not None:
+        return f"{trained.label} (eval)"
+    untrained = grid_agent(agent, policy, trains=False)
+    if untrained is not None:  # random: never trained, so also its "eval" results
+        return untrained.label
     if kind == "eval":
-        return f"{train_label(agent, result.get('policy'))} (eval)"
-    return f"{_agent_name(agent, result.get('policy'))} zero-shot"
+        return f"{train_label(agent, policy)} (eval)"
+    return f"{agent.upper()} zero-shot"
 
 
 def label_order(label: str) -> tuple[int, str]:

@@ -269,15 +269,10 @@ class PPOConfig(CheckpointSettings, EvalSettings, OptimizerSettings, LossSetting
     concern as flat attributes, and the checks between concerns."""
 
     def _check(self) -> None:
-        if not self.estimator.episodes and self.batch_size < 2 * self.num_minibatches:
-            raise VlmAgentError(
-                f"{self.num_minibatches} minibatches of a {self.batch_size}-sample rollout "
-                "leave fewer than 2 samples each (their normalized advantages are 0); "
-                "use fewer --num-minibatches or more --num-envs / --num-steps"
-            )
-        if self.estimator.episodes and self.num_envs % self.group_size:
-            raise VlmAgentError(f"--group-size {self.group_size} must divide --num-envs "
-                                f"{self.num_envs}")
+        # What the batches' source needs (a rollout's minibatches, an episode batch's groups).
+        from vlmagent.ppo.sources import source_type
+
+        source_type(self).check(self)
 
     def to_dict(self) -> dict[str, Any]:
         """Every setting under its field name (a flat dict: a run's config.json "ppo")."""

@@ -23,7 +23,7 @@ import copy
 import hashlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -41,6 +41,29 @@ class Episode:
 
     ret: float
     length: int
+
+
+class VecStep(NamedTuple):
+    """What one step of every env gave (:meth:`EnvRunner.step`); arrays are (N,)."""
+
+    rewards: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    finished: list[Episode]
+    """The episodes that ended on this step."""
+
+
+class StepDecision(NamedTuple):
+    """What :func:`collect_episodes` keeps with each step of a played episode
+    (:attr:`vlmagent.episodes.Step.info`): the policy's decision for that env."""
+
+    logprob: float
+    value: float
+    all_logprobs: torch.Tensor | None
+    """(A,) every action's log-probability; None for a generating policy."""
+    sample: Any
+    """What a generating policy wrote (:class:`vlmagent.generation.Generated`); None for
+    the other policies."""
 
 
 def _fingerprint(obs: dict[str, Any]) -> str:
@@ -81,8 +104,8 @@ class EnvRunner:
         self._next_start: list[dict[str, Any] | None] = [None] * self.num_envs
         self._actions: list[list[int]] = [[] for _ in range(self.num_envs)]
 
-    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[Episode]]:
-        """Step all envs; returns (rewards, terminated, truncated, finished episodes)."""
+    def step(self, actions: np.ndarray) -> VecStep:
+        """Step all envs; returns their rewards and done flags, and the finished episodes."""
         autoreset = self.next_done.copy()
         obs, rewards, terminated, truncated, _info = self.envs.step(actions)
         finished: list[Episode] = []
@@ -105,7 +128,7 @@ class EnvRunner:
                 self._next_start[i] = {"rng": copy.deepcopy(rng.bit_generator.state)}
         self.next_obs = obs
         self.next_done = np.logical_or(terminated, truncated)
-        return rewards, terminated, truncated, finished
+        return VecStep(rewards, terminated, truncated, finished)
 
     def state_dict(self) -> dict[str, Any]:
         """Plain Python data (safe for ``torch.load(weights_only=True)``)."""
@@ -348,18 +371,21 @@ def collect_episodes(agent: Agent, runner: EpisodeRunner, state_keys: bool = Fal
 
     seeds = runner.next_seeds()
 
-    def decide(batch: dict[str, Any], running: list[int]) -> tuple[Any, list[Any]]:
+    def decide(batch: dict[str, Any], running: list[int]) -> tuple[Any, list[StepDecision]]:
         d = agent.decide(batch)
         all_lp = None if d.all_logprobs is None else d.all_logprobs.float().cpu()
         return d.actions.cpu().tolist(), [
-            (float(d.logprobs[i]), float(d.values[i]), None if all_lp is None else all_lp[i],
-             None if d.samples is None else d.samples[i]) for i in range(len(running))]
+            StepDecision(float(d.logprobs[i]), float(d.values[i]),
+                         None if all_lp is None else all_lp[i],
+                         None if d.samples is None else d.samples[i])
+            for i in range(len(running))]
 
     key = (lambda env: env.get_wrapper_attr("state_key")()) if state_keys else None
     played = play_episodes(runner.envs, seeds, decide, label=key)
     n, t_max = runner.num_envs, max(ep.length for ep in played)
-    writes = played[0].steps[0].info[3] is not None
-    num_actions = 0 if writes else played[0].steps[0].info[2].numel()
+    first_decision: StepDecision = played[0].steps[0].info
+    writes = first_decision.sample is not None
+    num_actions = 0 if writes else first_decision.all_logprobs.numel()
     actions = torch.zeros(t_max, n, dtype=torch.long)
     logprobs, values, rewards = (torch.zeros(t_max, n) for _ in range(3))
     terminated = torch.zeros(t_max, n, dtype=torch.bool)
@@ -374,17 +400,18 @@ def collect_episodes(agent: Agent, runner: EpisodeRunner, state_keys: bool = Fal
     invalid = torch.zeros(t_max, n, dtype=torch.bool)
     for col, ep in enumerate(played):
         for t, st in enumerate(ep.steps):
-            lp, v, all_lp, sample = st.info
-            actions[t, col], logprobs[t, col], values[t, col] = st.action, lp, v
+            decision: StepDecision = st.info
+            actions[t, col] = st.action
+            logprobs[t, col], values[t, col] = decision.logprob, decision.value
             rewards[t, col] = st.reward
-            if sample is not None and not sample.valid:
+            if decision.sample is not None and not decision.sample.valid:
                 invalid[t, col] = True
                 rewards[t, col] -= invalid_penalty
             terminated[t, col], truncated[t, col] = st.terminated, st.truncated
             valid[t, col] = True
-            if all_lp is not None:
-                all_logprobs[t, col] = all_lp
-            samples[t][col] = sample
+            if decision.all_logprobs is not None:
+                all_logprobs[t, col] = decision.all_logprobs
+            samples[t][col] = decision.sample
             images[t, col] = st.obs["image"]
             texts[t][col] = st.obs["text"]
             if st.label is not None:
@@ -433,12 +460,12 @@ def collect_rollout(agent: Agent, runner: EnvRunner, num_steps: int,
         actions[step] = d.actions.cpu()
         logprobs[step] = d.logprobs.float().cpu()
         values[step] = d.values.float().cpu()
-        reward, term, trunc, finished = runner.step(d.actions.cpu().numpy())
-        rewards[step] = torch.as_tensor(reward, dtype=torch.float32)
+        stepped = runner.step(d.actions.cpu().numpy())
+        rewards[step] = torch.as_tensor(stepped.rewards, dtype=torch.float32)
         rewards[step] -= invalid_penalty * invalid[step].float()
-        terminated[step] = torch.as_tensor(term)
-        truncated[step] = torch.as_tensor(trunc)
-        episodes.extend(finished)
+        terminated[step] = torch.as_tensor(stepped.terminated)
+        truncated[step] = torch.as_tensor(stepped.truncated)
+        episodes.extend(stepped.finished)
     next_value = agent.value(runner.next_obs)
     stacked: dict[str, Any] = {}
     for key in obs_steps[0]:

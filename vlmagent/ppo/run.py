@@ -1,6 +1,7 @@
 """One process's training run, built in one place (:func:`open_run`): the accelerator
-(rank, world), the agent and its optimizer, the envs, the counters, the run folder's
-writer and checkpoints. The loop (:func:`vlmagent.ppo.trainer.train_loop`) reads it."""
+(rank, world), the agent and its optimizer, the source of its batches (the envs,
+:mod:`vlmagent.ppo.sources`), the counters, the run folder's writer and checkpoints. The
+loop (:func:`vlmagent.ppo.trainer.train_loop`) reads it."""
 
 from __future__ import annotations
 
@@ -18,10 +19,11 @@ from vlmagent import __version__
 from vlmagent.agents.base import Agent
 from vlmagent.errors import VlmAgentError
 from vlmagent.ppo.config import PPOConfig
-from vlmagent.ppo.distributed import broadcast_parameters, gather, sum_over_processes
+from vlmagent.ppo.distributed import broadcast_parameters, gather
 from vlmagent.ppo.probe import PolicyProbe
-from vlmagent.ppo.rollout import EnvRunner, EpisodeRunner
+from vlmagent.ppo.rollout import Episode
 from vlmagent.ppo.runio import STATE_VERSION, Checkpoints, RunWriter
+from vlmagent.ppo.sources import BatchSource, source_type
 from vlmagent.rundir import RunDir
 from vlmagent.seeding import global_rng_state, seed_everything, set_global_rng_state
 
@@ -61,13 +63,13 @@ class Run:
     optimizer: torch.optim.Optimizer | None
     scheduler: Any
     params: list[torch.nn.Parameter]
-    runner: EnvRunner | EpisodeRunner
+    source: BatchSource
+    """Where the batches come from (rollout fragments or complete episodes): the envs,
+    and the run's budget in updates or in steps."""
     perm_rng: np.random.Generator
     counters: dict[str, int]
     """``update``, ``global_step``, ``episodes``: what the metrics lines and the LR
     schedule (batches of episodes) count by."""
-    num_updates: int | None
-    """Updates to run (rollouts); None for batches of episodes, which run by steps."""
     writer: RunWriter
     checkpoints: Checkpoints
     saved_step: int | None
@@ -89,28 +91,20 @@ class Run:
 
     @property
     def planned_steps(self) -> int:
-        if self.num_updates is None:
-            return self.config.total_steps
-        return self.num_updates * self.config.batch_size * self.world
+        return self.source.planned_steps
 
     def finished(self) -> bool:
-        if self.num_updates is None:
-            return self.counters["global_step"] >= self.config.total_steps
-        return self.counters["update"] >= self.num_updates
+        return self.source.finished(self.counters)
 
     def learning_rates(self) -> tuple[float, float]:
         """The current (policy, value) learning rates (the configured ones without a group)."""
         return (_group_lr(self.optimizer, "policy", self.config.lr),
                 _group_lr(self.optimizer, "value", self.config.value_lr))
 
-    def advance(self, steps_taken: int, episodes: list[Any]) -> list[Any]:
+    def advance(self, steps_taken: int, episodes: list[Episode]) -> list[Episode]:
         """Count one update (``steps_taken`` env steps by this process), step the LR
         schedule; returns every process's finished ``episodes``."""
-        c = self.counters
-        c["global_step"] += (int(sum_over_processes(steps_taken, self.world))
-                             if self.config.estimator.episodes
-                             else self.config.batch_size * self.world)
-        c["update"] += 1
+        self.source.advance(self.counters, steps_taken)
         if self.scheduler is not None:
             with warnings.catch_warnings():
                 # An update without signal takes no optimizer step; the schedule still
@@ -118,7 +112,7 @@ class Run:
                 warnings.filterwarnings("ignore", "Detected call of `lr_scheduler")
                 self.scheduler.step()
         episodes = gather(episodes, self.world)
-        c["episodes"] += len(episodes)
+        self.counters["episodes"] += len(episodes)
         return episodes
 
     def save(self, path: Path) -> Path:
@@ -136,11 +130,11 @@ class Run:
         """Everything one process owns: RNGs and its envs."""
         return {**global_rng_state(),
                 "perm_rng": copy.deepcopy(self.perm_rng.bit_generator.state),
-                "envs": self.runner.state_dict()}
+                "envs": self.source.state_dict()}
 
     def close(self) -> None:
         self.writer.close()
-        self.runner.close()
+        self.source.close()
 
 
 def _group_lr(optimizer: torch.optim.Optimizer | None, name: str, default: float) -> float:
@@ -155,21 +149,13 @@ def open_run(agent: Agent, env_name: str, config: PPOConfig, run_dir: RunDir, *,
     """This process's run: fresh (seeded) or from a checkpoint's trainer state."""
     acc = accelerator
     rank, world = acc.process_index, acc.num_processes
-    num_updates = None  # a batch of episodes has as many steps as they take: run by steps
-    if not config.estimator.episodes:
-        num_updates = config.total_steps // (config.batch_size * world)
-        if num_updates < 1:
-            raise VlmAgentError(
-                f"total steps {config.total_steps} is less than one update "
-                f"({config.num_envs} envs x {config.num_steps} steps x {world} processes)")
+    source = source_type(config)(config, world)  # no envs yet; the budget is checked
     counters = {"update": 0, "global_step": 0, "episodes": 0}
-    optimizer, scheduler, params = _optimizer(agent, config, num_updates, acc.device, world,
+    optimizer, scheduler, params = _optimizer(agent, config, source, acc.device, world,
                                               counters)
-    runner, perm_rng, start = _start_state(env_name, env_options, config, rank, world,
-                                           optimizer, scheduler, resume_state, agent.device)
+    perm_rng, start = _start_state(source, env_name, env_options, config, rank, optimizer,
+                                   scheduler, resume_state, agent.device)
     counters.update(start)  # the same dict: the schedule reads it
-    if num_updates is not None:
-        counters["update"] = min(counters["update"], num_updates)
     run_config = {"env": env_name, "env_options": env_options, "agent": agent.describe(),
                   "ppo": config.to_dict(), "seed": config.seed, "world_size": world,
                   "package_version": __version__}
@@ -182,17 +168,17 @@ def open_run(agent: Agent, env_name: str, config: PPOConfig, run_dir: RunDir, *,
         probe = PolicyProbe.open(agent, env_name, env_options, config.probe_states, run_dir,
                                  fresh=counters["global_step"] == 0)
     return Run(agent, env_name, env_options, config, run_dir, acc, optimizer, scheduler, params,
-               runner, perm_rng, counters, num_updates, writer, checkpoints,
+               source, perm_rng, counters, writer, checkpoints,
                counters["global_step"] if resume_state is not None else None, probe)
 
 
-def _optimizer(agent: Agent, config: PPOConfig, num_updates: int | None, device: Any,
+def _optimizer(agent: Agent, config: PPOConfig, source: BatchSource, device: Any,
                world: int, counters: dict[str, int]
                ) -> tuple[torch.optim.Optimizer | None, Any, list[torch.nn.Parameter]]:
     """Adam over the agent's parameter groups (two learning rates; no "value" group when
-    the estimator uses no critic), the linear schedule (by updates, or, for batches of
-    episodes, by ``counters["global_step"]`` of ``total_steps``), and the flat parameter
-    list; parameters broadcast from rank 0."""
+    the estimator uses no critic), the linear schedule (the source's fraction: by updates,
+    or, for batches of episodes, by ``counters["global_step"]`` of ``total_steps``), and
+    the flat parameter list; parameters broadcast from rank 0."""
     if agent.device != device:
         agent.to(device)
     agent.train()
@@ -207,12 +193,10 @@ def _optimizer(agent: Agent, config: PPOConfig, num_updates: int | None, device:
         return None, None, params
     optimizer = torch.optim.Adam(param_groups, eps=config.adam_eps)
 
-    def lr_lambda(k: int) -> float:  # CleanRL's frac = 1 - (update - 1) / num_updates
+    def lr_lambda(k: int) -> float:
         if not config.anneal_lr:
             return 1.0
-        if num_updates is None:
-            return max(0.0, 1.0 - counters["global_step"] / config.total_steps)
-        return max(0.0, 1.0 - k / num_updates)
+        return source.lr_fraction(k, counters["global_step"])
 
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda)
     # Every trainable group, also one the estimator leaves out of the optimizer (the value
@@ -221,17 +205,19 @@ def _optimizer(agent: Agent, config: PPOConfig, num_updates: int | None, device:
     return optimizer, scheduler, params
 
 
-def _start_state(env_name: str, env_options: dict[str, Any], config: PPOConfig, rank: int,
-                 world: int, optimizer: Any, scheduler: Any,
+def _start_state(source: BatchSource, env_name: str, env_options: dict[str, Any],
+                 config: PPOConfig, rank: int, optimizer: Any, scheduler: Any,
                  resume_state: dict[str, Any] | None, acc_device: Any = "cpu"
-                 ) -> tuple[EnvRunner | EpisodeRunner, np.random.Generator, dict[str, int]]:
-    """This process's envs, RNGs and counters: fresh (seeded) or from a checkpoint."""
+                 ) -> tuple[np.random.Generator, dict[str, int]]:
+    """This process's envs (opened in ``source``), RNGs and counters: fresh (seeded) or
+    from a checkpoint."""
     seeds = [config.seed + rank * config.num_envs + i for i in range(config.num_envs)]
     perm_rng = np.random.default_rng(config.seed + rank)
     counters = {"update": 0, "global_step": 0, "episodes": 0}
     if resume_state is None:
         seed_everything(config.seed + rank)
-        return _new_runner(env_name, env_options, config, rank, seeds), perm_rng, counters
+        source.open(env_name, env_options, rank, seeds)
+        return perm_rng, counters
     if resume_state.get("version") != STATE_VERSION:
         raise VlmAgentError(
             f"trainer state version {resume_state.get('version')!r} is not {STATE_VERSION}")
@@ -241,31 +227,17 @@ def _start_state(env_name: str, env_options: dict[str, Any], config: PPOConfig, 
         scheduler.load_state_dict(resume_state["scheduler"])
     rank_states = resume_state["ranks"]
     if rank < len(rank_states):
-        runner = _new_runner(env_name, env_options, config, rank, seeds)
-        runner.load_state_dict(rank_states[rank]["envs"])
+        source.open(env_name, env_options, rank, seeds)
+        source.load_state_dict(rank_states[rank]["envs"])
         set_global_rng_state(rank_states[rank])
         perm_rng.bit_generator.state = rank_states[rank]["perm_rng"]
     else:
         # This rank was not in the checkpoint (more processes now): fresh envs.
         seed_everything(config.seed + rank + counters["global_step"])
-        runner = _new_runner(env_name, env_options, config, rank,
-                             [s + counters["global_step"] for s in seeds])
+        source.open(env_name, env_options, rank, [s + counters["global_step"] for s in seeds])
     _note_inexact_resume(resume_state, rank, acc_device)
-    if int(resume_state.get("world_size", world)) != world and not config.estimator.episodes:
-        # Another number of processes: count updates by steps (not exact any more).
-        counters["update"] = counters["global_step"] // (config.batch_size * world)
-    return runner, perm_rng, counters
-
-
-def _new_runner(env_name: str, env_options: dict[str, Any], config: PPOConfig, rank: int,
-                start_seeds: list[int]) -> EnvRunner | EpisodeRunner:
-    from vlmagent.envs import make_env, make_vec_env
-
-    if config.estimator.episodes:
-        envs = [make_env(env_name, **env_options) for _ in range(config.num_envs)]
-        return EpisodeRunner(envs, config.group_size, config.seed, rank)
-    return EnvRunner(make_vec_env(env_name, config.num_envs, seed=start_seeds[0], **env_options),
-                     start_seeds)
+    saved_world = int(resume_state.get("world_size", source.world))
+    return perm_rng, source.resumed(counters, saved_world)
 
 
 def _note_inexact_resume(resume_state: dict[str, Any], rank: int, acc_device: Any) -> None:

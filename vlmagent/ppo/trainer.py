@@ -1,10 +1,11 @@
 """The PPO training loop, for every agent behind the :class:`~vlmagent.agents.base.Agent`
 interface (it never looks at the agent's type).
 
-:func:`ppo_iteration` is one PPO iteration as in CleanRL's ``ppo.py`` (rollout, GAE,
-epochs x minibatches of the clipped loss in :func:`~vlmagent.ppo.update.ppo_update`);
-:func:`train_loop` runs it with metrics, evaluation and checkpoints around it, on the
-process's :class:`~vlmagent.ppo.run.Run`. The closing reports (the held-out comparison,
+:func:`ppo_iteration` is one PPO iteration as in CleanRL's ``ppo.py`` (a batch from the
+run's :class:`~vlmagent.ppo.sources.BatchSource`, its advantages, epochs x minibatches of
+the clipped loss in :func:`~vlmagent.ppo.update.ppo_update`); :func:`train_loop` runs it
+with metrics, evaluation and checkpoints around it, on the process's
+:class:`~vlmagent.ppo.run.Run`. The closing reports (the held-out comparison,
 the episode page) are the commands' (:mod:`vlmagent.runs`): the trainer trains.
 
 Deviations from vanilla PPO (and from CleanRL):
@@ -36,20 +37,26 @@ Deviations from vanilla PPO (and from CleanRL):
    ``kl`` is the exact KL(rollout policy || current policy) over every action (the
    rollout keeps every action's log-probability), next to PPO's sampled ``approx_kl``.
 7. **Exact resume**: checkpoints carry optimizer/scheduler state, every RNG state and the
-   envs' replay state (:class:`~vlmagent.ppo.rollout.EnvRunner`), so on the CPU a
-   resumed run writes the same ``metrics.jsonl`` lines (``sps`` aside) as one that was
-   never stopped. Stopping: Ctrl-C or SIGTERM (or ``on_update`` raising
-   KeyboardInterrupt) sets a flag that the loop reads between updates; the run saves the
-   update it just finished as ``checkpoints/step-N/`` and returns ``"interrupted"`` (the
-   CLI exits 130). A second signal stops at once, keeping the last checkpoint. The files
-   and checkpoints are written by :mod:`vlmagent.ppo.runio`, which also holds the run
-   folder's lock (one writer at a time).
+   envs' state (the batch source's: :class:`~vlmagent.ppo.rollout.EnvRunner`'s replay
+   state, or the number of episode batches played), so on the CPU a resumed run writes
+   the same ``metrics.jsonl`` lines (``sps`` aside) as one that was never stopped.
+   Stopping: Ctrl-C or SIGTERM (or ``on_update`` raising KeyboardInterrupt) sets a flag
+   that the loop reads between updates; the run saves the update it just finished as
+   ``checkpoints/step-N/`` and returns ``"interrupted"`` (the CLI exits 130). A second
+   signal stops at once, keeping the last checkpoint. The files and checkpoints are
+   written by :mod:`vlmagent.ppo.runio`, which also holds the run folder's lock (one
+   writer at a time).
 
 8. **A KL trust region** on the full action distribution: ``kl_coef`` adds
    ``kl_coef * KL(rollout policy || current policy)`` to the loss, and ``max_kl`` stops
    the update (its remaining minibatches and epochs, the current step not taken) as
    soon as a minibatch's policy has moved further than that from the rollout's (SB3 stops
    on its sampled estimate; one destructive step of a small LoRA model can undo a run).
+9. **Batches of complete episodes** for the critic-free group estimators (``grpo``,
+   ``rloo``, ``gigpo``; :mod:`vlmagent.ppo.advantages`): one episode per env, the envs
+   of a group from one seed, instead of fixed-length rollout fragments; such a run
+   counts its budget and anneals its learning rate by the steps taken, not by updates
+   (:class:`~vlmagent.ppo.sources.EpisodeSource`).
 
 The agent stays in ``train()`` mode for rollouts too (the bitsandbytes 4-bit trap in
 PLATFORM.md); rollouts run under ``torch.no_grad`` via ``agent.act``.
@@ -62,28 +69,29 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 
 from vlmagent import threads
+from vlmagent.agents import build_agent
 from vlmagent.agents.base import Agent
-from vlmagent.checkpoint import agent_from_description, rebuild_agent
+from vlmagent.checkpoint import rebuild_agent
 from vlmagent.errors import VlmAgentError
 from vlmagent.evaluate import success_rate
 from vlmagent.fileio import json_safe
 from vlmagent.ppo.advantages import Advantages
 from vlmagent.ppo.config import PPOConfig
 from vlmagent.ppo.distributed import all_reduce_sum, broadcast_object, make_accelerator
-from vlmagent.ppo.rollout import EnvRunner, EpisodeRunner, collect_episodes, collect_rollout
+from vlmagent.ppo.rollout import Episode
 from vlmagent.ppo.run import Run, open_run
 from vlmagent.ppo.runio import RunLock, StopSignals
+from vlmagent.ppo.sources import BatchSource
 from vlmagent.ppo.update import NonFiniteUpdate, exact_kl, ppo_update
 from vlmagent.rundir import RunDir, enclosing_checkpoint, latest_checkpoint
-from vlmagent.seeding import seed_everything
 
-__all__ = ["TIMING_KEYS", "TrainResult", "exact_kl", "ppo_iteration", "ppo_update",
+__all__ = ["TIMING_KEYS", "Iteration", "TrainResult", "exact_kl", "ppo_iteration", "ppo_update",
            "read_run_config", "resume", "rollout_advantages", "train", "train_loop"]
 
 #: metrics.jsonl keys that depend on wall-clock time or on the machine's load (differ
@@ -145,32 +153,35 @@ def rollout_advantages(rollout: Any, config: PPOConfig) -> Advantages:
     return config.estimator.compute(rollout, config)
 
 
+class Iteration(NamedTuple):
+    """What one PPO iteration gives the loop."""
+
+    episodes: list[Episode]
+    """The episodes that finished during its batch."""
+    losses: dict[str, float]
+    """The update's mean losses and diagnostics."""
+    steps_taken: int
+    """The env steps this process took."""
+
+
 def ppo_iteration(
     agent: Agent,
-    runner: EnvRunner | EpisodeRunner,
+    source: BatchSource,
     optimizer: torch.optim.Optimizer | None,
     params: list[torch.nn.Parameter],
     config: PPOConfig,
     perm_rng: np.random.Generator,
     world: int = 1,
-) -> tuple[list[tuple[float, int]], dict[str, float], int]:
-    """One PPO iteration: a rollout (or, for a group estimator, one complete episode per
-    env), the advantages, the clipped-surrogate update.
-
-    Returns the episodes that finished, as ``(return, length)``, the update's mean losses
-    and diagnostics, and the env steps this process took.
-    """
-    if config.estimator.episodes:
-        rollout = collect_episodes(agent, runner, state_keys=config.advantage == "gigpo",
-                                   invalid_penalty=config.invalid_penalty)
-    else:
-        rollout = collect_rollout(agent, runner, config.num_steps, config.invalid_penalty)
+) -> Iteration:
+    """One PPO iteration: a batch from ``source`` (a rollout, or for a group estimator one
+    complete episode per env), the advantages, the clipped-surrogate update."""
+    rollout = source.collect(agent)
     adv = rollout_advantages(rollout, config)
     losses = ppo_update(agent, optimizer, params, rollout, adv, config, perm_rng, world)
     if rollout.invalid_share is not None:  # a generating policy; the mean over processes
         share = all_reduce_sum(torch.tensor([rollout.invalid_share]), world)
         losses["invalid_share"] = float(share[0]) / world
-    return [(e.ret, e.length) for e in rollout.episodes], losses, rollout.steps_taken
+    return Iteration(rollout.episodes, losses, rollout.steps_taken)
 
 
 # --------------------------------------------------------------------------- loop
@@ -216,8 +227,8 @@ def _update(run: Run, clock: tuple[float, int]) -> dict[str, Any]:
     """One PPO iteration, counted and logged; returns its metrics line."""
     lr_now, value_lr_now = run.learning_rates()
     try:
-        episodes, losses, taken = ppo_iteration(run.agent, run.runner, run.optimizer, run.params,
-                                                run.config, run.perm_rng, run.world)
+        done = ppo_iteration(run.agent, run.source, run.optimizer, run.params, run.config,
+                             run.perm_rng, run.world)
     except NonFiniteUpdate as exc:
         last = (f"the last checkpoint is step {run.saved_step}" if run.saved_step
                 else "no checkpoint was written")
@@ -226,13 +237,13 @@ def _update(run: Run, clock: tuple[float, int]) -> dict[str, Any]:
             f"({exc.grad_norm}); stopped without saving it ({last}); try a smaller --lr or "
             "--max-grad-norm"
         ) from None
-    episodes = run.advance(taken, episodes)
+    episodes = run.advance(done.steps_taken, done.episodes)
     probe = run.probe.measure(run.agent) if run.probe is not None else {}
     elapsed = max(time.time() - clock[0], 1e-9)
     metrics = json_safe({
         **run.counters,
         **_episode_stats(episodes),
-        **losses,
+        **done.losses,
         **probe,
         "lr": lr_now,
         "value_lr": value_lr_now if run.config.estimator.needs_critic else None,
@@ -252,12 +263,12 @@ def _result(run: Run, status: str, checkpoint: Path, last: dict[str, Any] | None
                        is_main=run.is_main)
 
 
-def _episode_stats(episodes: list[tuple[float, int]]) -> dict[str, float]:
+def _episode_stats(episodes: list[Episode]) -> dict[str, float]:
     if not episodes:
         nan = float("nan")
         return {"mean_return": nan, "std_return": nan, "success_rate": nan, "mean_length": nan}
-    rets = np.array([r for r, _ in episodes], dtype=np.float64)
-    lens = np.array([n for _, n in episodes], dtype=np.float64)
+    rets = np.array([e.ret for e in episodes], dtype=np.float64)
+    lens = np.array([e.length for e in episodes], dtype=np.float64)
     return {
         "mean_return": float(rets.mean()),
         "std_return": float(rets.std()),
@@ -352,9 +363,9 @@ def resume(
         config = replace(config, total_steps=int(total_steps))
     env_options = dict(run_config.get("env_options") or {})
     if ckpt is None:
-        seed_everything(config.seed)  # the initial weights of the run as first started
-        agent = agent_from_description(run_config["agent"], run_config["env"], env_options,
-                                       origin=run.config)
+        # Seeded as a fresh run is: the initial weights of the run as first started.
+        agent = build_agent(run_config["agent"], run_config["env"], env_options,
+                            seed=config.seed, origin=run.config)
         state = None
     else:
         agent, state = rebuild_agent(ckpt), ckpt.trainer_state()
