@@ -6,7 +6,10 @@ that finished inside the rollout only), and fits a ridge regression from each ca
 value input (``VLMConfig.value_input``: ``last``, ``mean``, ``last+mean``) to the return.
 Fitted on the episodes of the first half of the envs, scored (R^2) on the other half, so
 no episode is on both sides. A feature that explains little of the return variance cannot
-give the value head, and so the advantages, much to work with.
+give the value head, and so the advantages, much to work with. Also scored on the same
+held-out states: the predictions of the value head a run starts with (``r2_head``: the
+head shipped with the model, ``value_head.safetensors``, when it has one; else a random
+head, whose R^2 says nothing), as they are, no fit.
 
     python bench/critic.py --env fetch
     python bench/critic.py --env frozenlake --envs 8 --steps 128
@@ -74,17 +77,22 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=128)
     parser.add_argument("--gamma", type=float, default=0.99)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                        help="a VLMConfig field (e.g. model=DIR)")
     args = parser.parse_args()
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     import torch
 
     from vlmagent.agents import make_agent
+    from vlmagent.agents.config import VLMConfig
     from vlmagent.envs import make_vec_env
     from vlmagent.ppo.rollout import EnvRunner, collect_rollout
     from vlmagent.seeding import seed_everything
+    from vlmagent.settings import assignments
 
     seed_everything(args.seed)
-    agent = make_agent("vlm", env=args.env, model=args.model)
+    (opts,) = assignments(args.set, VLMConfig)
+    agent = make_agent("vlm", env=args.env, **{"model": args.model, **opts})
     seeds = [1000 + args.seed * 100 + i for i in range(args.envs)]
     with contextlib.redirect_stdout(io.StringIO()):
         runner = EnvRunner(make_vec_env(args.env, args.envs), seeds)
@@ -112,6 +120,21 @@ def main() -> None:
             out[f"r2_{name}"] = round(r2, 3)
             print(f"{args.env}: value input {name:9s} held-out R^2 {r2:+.3f} "
                   f"({len(y)} states, {len(rollout.episodes)} episodes)", flush=True)
+        agent.scorer.value_input = agent.cfg.value_input
+        held = np.nonzero(~train)[0]
+        pred = []
+        for i in range(0, len(held), 32):
+            idx = held[i:i + 32]
+            batch = {k: (v[idx] if isinstance(v, np.ndarray) else [v[j] for j in idx])
+                     for k, v in obs.items()}
+            pred.append(agent.value(batch).double().numpy())
+        p, yt = np.concatenate(pred), y[~train]
+        r2_head = 1.0 - float(((p - yt) ** 2).mean() / max(yt.var(), 1e-12))
+    shipped = agent.value_head_source is not None
+    out.update(r2_head=round(r2_head, 3), head="shipped" if shipped else "random",
+               head_mean=round(float(p.mean()), 3), return_mean=round(float(yt.mean()), 3))
+    print(f"{args.env}: the {'shipped' if shipped else 'random'} value head's own predictions "
+          f"held-out R^2 {r2_head:+.3f} (mean {p.mean():.3f}, return mean {yt.mean():.3f})")
     print(json.dumps(out))
 
 
