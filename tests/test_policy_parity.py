@@ -47,9 +47,8 @@ def observations() -> dict:
 
 
 def trained_run(model_dir, tmp_path, **agent_options):
-    options = {k: v for k, v in agent_options.items() if v}  # (unset: the default)
     agent = runs.build_agent("vlm", ENV, OPTIONS, {"model": str(model_dir), "lora_r": 4,
-                                                   **options}, seed=3)
+                                                   **agent_options}, seed=3)
     cfg = replace(preset("default", "vlm"), num_envs=2, num_steps=4, total_steps=16,
                   num_minibatches=2, lr=5e-2, value_lr=1e-2, seed=3, final_eval_episodes=0)
     result = train(agent, ENV, cfg, tmp_path / "run", env_options=OPTIONS)
@@ -58,12 +57,14 @@ def trained_run(model_dir, tmp_path, **agent_options):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("lora_layers", "policy_head"), [(0, False), (1, False), (1, True)],
-                         ids=["every-layer", "top-layer", "top-layer+head"])
-def test_the_trained_policy_is_the_evaluated_policy(tiny_idefics_dir, tmp_path, lora_layers,
-                                                   policy_head):
-    agent, run = trained_run(tiny_idefics_dir, tmp_path, lora_layers=lora_layers,
-                             policy_head=policy_head)
+@pytest.mark.parametrize("options", [
+    {"lora_layers": 0},
+    {"lora_layers": 1},
+    {"lora_layers": 1, "policy_head": True},
+    {"lora_layers": 2, "policy_head": True, "prior_floor": 0.5, "policy_mix": 0.1},
+], ids=["every-layer", "top-layer", "top-layer+head", "two-layers+head+floor+mix"])
+def test_the_trained_policy_is_the_evaluated_policy(tiny_idefics_dir, tmp_path, options):
+    agent, run = trained_run(tiny_idefics_dir, tmp_path, **options)
     obs = observations()
     with torch.no_grad():
         agent.train()

@@ -74,18 +74,17 @@ class VLMConfig:
     (the end of the action template) adds a logit per action to Eq. 1. Its last layer
     starts at zero, so the untrained policy is the zero-shot one; it lets PPO move the
     policy per state where the adapters alone move it little."""
-    policy_mix: float = 0.0
-    """With ``--policy-head``: the share of the policy that is the head's own softmax,
-    ``(1 - mix) softmax(Eq. 1 + head) + mix softmax(head)``. Above 0 every action keeps a
-    probability of at least ``mix / A`` from the start and the head learns actions whose
-    Eq. 1 score makes them all but impossible (a wrong prior, e.g. action texts the model
-    never saw); the starting policy is then no longer exactly the zero-shot one."""
     prior_floor: float = 0.0
-    """With ``--policy-head``: Eq. 1 scores more than this many nats below the state's best
-    action are raised to it before the head's logits are added, so the head can lift an
-    action that the model's prior all but rules out (a wrong prior: action texts the model
-    never saw score hundreds of nats down) by this many nats instead; 0: off. The starting
-    (zero-shot) policy is Eq. 1 as it is."""
+    """With ``--policy-head``: an action whose Eq. 1 score is more than this many nats
+    below the state's best is *ruled out* by the model's prior (action texts it never saw:
+    70-120 nats down; on the paper's envs no action of the bundled model is ever 10 below)
+    and is scored at best minus this, so the head can lift it by this many nats instead of
+    by a hundred; 0: off. A state with nothing ruled out is scored as without it."""
+    policy_mix: float = 0.0
+    """With ``--prior-floor``: in a state where the prior rules out some actions, this share
+    of the policy is the head's softmax over them, ``(1 - mix) softmax(Eq. 1 + head) + mix
+    softmax(head over the ruled-out)``, so each is tried from the start and learned like
+    any other. The starting (zero-shot) policy is Eq. 1 as it is."""
     policy: str = "score"
     """``score``: the softmax over each action's log-likelihood (Eq. 1, the paper's);
     ``generate``: the model writes ``<think>...</think><answer>ACTION</answer>`` and the
@@ -119,12 +118,13 @@ class VLMConfig:
             raise VlmAgentError(f"lora_layers must not be negative, not {self.lora_layers}")
         if not 0 <= float(self.policy_mix) < 1:
             raise VlmAgentError(f"policy_mix must be in [0, 1), not {self.policy_mix}")
-        if float(self.policy_mix) > 0 and not self.policy_head:
-            raise VlmAgentError("policy_mix needs the policy head (--policy-head)")
         if not math.isfinite(float(self.prior_floor)) or self.prior_floor < 0:
             raise VlmAgentError(f"prior_floor must be a number >= 0, not {self.prior_floor}")
         if float(self.prior_floor) > 0 and not self.policy_head:
             raise VlmAgentError("prior_floor needs the policy head (--policy-head)")
+        if float(self.policy_mix) > 0 and not float(self.prior_floor) > 0:
+            raise VlmAgentError("policy_mix needs the prior floor (--prior-floor): it mixes "
+                                "in the actions the prior rules out")
         if self.policy_head and self.policy == "generate":
             raise VlmAgentError("the policy head scores a fixed action set: it does not go "
                                 "with --policy generate")

@@ -3,8 +3,6 @@ the residual policy head (``--policy-head``), and how the head's logits join Eq.
 
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import nn
 
@@ -59,18 +57,34 @@ class PolicyHead(nn.Module):
         return self.net(h.float())
 
 
-def mixed_logits(scores: torch.Tensor, head: torch.Tensor, mix: float, floor: float = 0.0
-                 ) -> torch.Tensor:
-    """The policy's logits (B, A) from the Eq. 1 scores and the head's logits (both (B, A)):
-    ``scores + head`` (mix 0), else the log of the mixture
-    ``(1 - mix) softmax(scores + head) + mix softmax(head)``: the head's own softmax keeps
-    every action's probability at least ``mix / A`` at the start and gets the gradient of
-    actions the scores make all but impossible (a prior that is wrong). ``floor`` > 0 first
-    raises every score to at least the state's best minus ``floor``."""
-    if floor > 0:
-        scores = torch.maximum(scores, scores.max(-1, keepdim=True).values - floor)
-    residual = scores + head
-    if mix == 0:
+#: A logit that is 0 after the softmax in fp32 (exp underflows), without inf arithmetic.
+_NEVER = -1e4
+
+
+def mixed_logits(scores: torch.Tensor, head: torch.Tensor, mix: float = 0.0,
+                 floor: float = 0.0) -> torch.Tensor:
+    """The policy's logits (B, A) from the Eq. 1 scores and the head's logits (both (B, A)).
+
+    Without a floor: ``scores + head``, the head a residual on the model's prior. With a
+    ``floor`` > 0, an action the prior *rules out* (its score more than ``floor`` below the
+    state's best: action texts the model never saw score 70-120 nats down, while on the
+    paper's envs no action of the bundled model is ever 10 below) is scored at best minus
+    ``floor``, so the head can lift it by ``floor`` nats instead of by a hundred; and with
+    ``mix`` > 0, in a state that has ruled-out actions, the policy is the mixture
+
+        (1 - mix) softmax(scores + head) + mix softmax(head over the ruled-out actions)
+
+    so that each of them is tried from the start (``mix`` / their number each) and the
+    head gets their gradient. A state with nothing ruled out is scored as without a floor:
+    where the prior is only uncertain, it is left as it is (no exploration cost)."""
+    if floor <= 0:
+        return scores + head
+    best = scores.max(-1, keepdim=True).values
+    ruled_out = scores < best - floor  # (B, A)
+    residual = torch.where(ruled_out, best - floor, scores) + head
+    if mix <= 0:
         return residual
-    return torch.logaddexp(math.log1p(-mix) + residual.log_softmax(-1),
-                           math.log(mix) + head.log_softmax(-1))
+    weight = mix * ruled_out.any(-1, keepdim=True).to(residual.dtype)  # (B, 1): 0 or mix
+    explore = head.masked_fill(~ruled_out, _NEVER).log_softmax(-1)  # the ruled-out ones
+    return torch.logaddexp(torch.log1p(-weight) + residual.log_softmax(-1),
+                           torch.log(weight) + explore)
