@@ -61,8 +61,8 @@ def trained_run(model_dir, tmp_path, **agent_options):
     {"lora_layers": 0},
     {"lora_layers": 1},
     {"lora_layers": 1, "policy_head": True},
-    {"lora_layers": 2, "policy_head": True, "prior_floor": 0.5, "policy_mix": 0.1},
-], ids=["every-layer", "top-layer", "top-layer+head", "two-layers+head+floor+mix"])
+    {"lora_layers": 2, "policy_head": True, "prior_cutoff": 0.5},
+], ids=["every-layer", "top-layer", "top-layer+head", "two-layers+head+cutoff"])
 def test_the_trained_policy_is_the_evaluated_policy(tiny_idefics_dir, tmp_path, options):
     agent, run = trained_run(tiny_idefics_dir, tmp_path, **options)
     obs = observations()

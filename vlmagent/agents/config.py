@@ -74,17 +74,13 @@ class VLMConfig:
     (the end of the action template) adds a logit per action to Eq. 1. Its last layer
     starts at zero, so the untrained policy is the zero-shot one; it lets PPO move the
     policy per state where the adapters alone move it little."""
-    prior_floor: float = 0.0
+    prior_cutoff: float = 0.0
     """With ``--policy-head``: an action whose Eq. 1 score is more than this many nats
-    below the state's best is *ruled out* by the model's prior (action texts it never saw:
-    70-120 nats down; on the paper's envs no action of the bundled model is ever 10 below)
-    and is scored at best minus this, so the head can lift it by this many nats instead of
-    by a hundred; 0: off. A state with nothing ruled out is scored as without it."""
-    policy_mix: float = 0.0
-    """With ``--prior-floor``: in a state where the prior rules out some actions, this share
-    of the policy is the head's softmax over them, ``(1 - mix) softmax(Eq. 1 + head) + mix
-    softmax(head over the ruled-out)``, so each is tried from the start and learned like
-    any other. The starting (zero-shot) policy is Eq. 1 as it is."""
+    below the state's best is taken as unknown to the model, not judged by it (action texts
+    the bundled model never saw score 70-120 nats down; on the paper's envs none of its
+    actions is ever 10 below), and scored as the state's average known action, so PPO tries
+    and learns it; 0: off. A state with no unknown action is scored as without it; the
+    starting (zero-shot) policy is Eq. 1 as it is."""
     policy: str = "score"
     """``score``: the softmax over each action's log-likelihood (Eq. 1, the paper's);
     ``generate``: the model writes ``<think>...</think><answer>ACTION</answer>`` and the
@@ -116,15 +112,10 @@ class VLMConfig:
             raise VlmAgentError(f"lora_dropout must be in [0, 1), not {self.lora_dropout}")
         if int(self.lora_layers) < 0:
             raise VlmAgentError(f"lora_layers must not be negative, not {self.lora_layers}")
-        if not 0 <= float(self.policy_mix) < 1:
-            raise VlmAgentError(f"policy_mix must be in [0, 1), not {self.policy_mix}")
-        if not math.isfinite(float(self.prior_floor)) or self.prior_floor < 0:
-            raise VlmAgentError(f"prior_floor must be a number >= 0, not {self.prior_floor}")
-        if float(self.prior_floor) > 0 and not self.policy_head:
-            raise VlmAgentError("prior_floor needs the policy head (--policy-head)")
-        if float(self.policy_mix) > 0 and not float(self.prior_floor) > 0:
-            raise VlmAgentError("policy_mix needs the prior floor (--prior-floor): it mixes "
-                                "in the actions the prior rules out")
+        if not math.isfinite(float(self.prior_cutoff)) or self.prior_cutoff < 0:
+            raise VlmAgentError(f"prior_cutoff must be a number >= 0, not {self.prior_cutoff}")
+        if float(self.prior_cutoff) > 0 and not self.policy_head:
+            raise VlmAgentError("prior_cutoff needs the policy head (--policy-head)")
         if self.policy_head and self.policy == "generate":
             raise VlmAgentError("the policy head scores a fixed action set: it does not go "
                                 "with --policy generate")

@@ -57,34 +57,22 @@ class PolicyHead(nn.Module):
         return self.net(h.float())
 
 
-#: A logit that is 0 after the softmax in fp32 (exp underflows), without inf arithmetic.
-_NEVER = -1e4
-
-
-def mixed_logits(scores: torch.Tensor, head: torch.Tensor, mix: float = 0.0,
-                 floor: float = 0.0) -> torch.Tensor:
+def policy_logits(scores: torch.Tensor, head: torch.Tensor, cutoff: float = 0.0
+                  ) -> torch.Tensor:
     """The policy's logits (B, A) from the Eq. 1 scores and the head's logits (both (B, A)).
 
-    Without a floor: ``scores + head``, the head a residual on the model's prior. With a
-    ``floor`` > 0, an action the prior *rules out* (its score more than ``floor`` below the
-    state's best: action texts the model never saw score 70-120 nats down, while on the
-    paper's envs no action of the bundled model is ever 10 below) is scored at best minus
-    ``floor``, so the head can lift it by ``floor`` nats instead of by a hundred; and with
-    ``mix`` > 0, in a state that has ruled-out actions, the policy is the mixture
-
-        (1 - mix) softmax(scores + head) + mix softmax(head over the ruled-out actions)
-
-    so that each of them is tried from the start (``mix`` / their number each) and the
-    head gets their gradient. A state with nothing ruled out is scored as without a floor:
-    where the prior is only uncertain, it is left as it is (no exploration cost)."""
-    if floor <= 0:
-        return scores + head
-    best = scores.max(-1, keepdim=True).values
-    ruled_out = scores < best - floor  # (B, A)
-    residual = torch.where(ruled_out, best - floor, scores) + head
-    if mix <= 0:
-        return residual
-    weight = mix * ruled_out.any(-1, keepdim=True).to(residual.dtype)  # (B, 1): 0 or mix
-    explore = head.masked_fill(~ruled_out, _NEVER).log_softmax(-1)  # the ruled-out ones
-    return torch.logaddexp(torch.log1p(-weight) + residual.log_softmax(-1),
-                           torch.log(weight) + explore)
+    ``scores + head``: the head is a residual on the model's prior. With ``cutoff`` > 0, an
+    action whose score is more than ``cutoff`` nats below the state's best is taken as
+    *unknown* to the model rather than as judged by it (action texts the bundled model
+    never saw score 70-120 nats below the best; on the paper's envs no action of it is ever
+    10 below): it is scored as the state's average known action (the log of the known
+    actions' mean probability), so it is tried and learned like the others instead of
+    never being sampled. A state with no unknown action is scored as without the cutoff."""
+    if cutoff > 0:
+        best = scores.max(-1, keepdim=True).values
+        unknown = scores < best - cutoff  # (B, A); the best action is always known
+        known = scores.masked_fill(unknown, float("-inf"))
+        average = (known.logsumexp(-1, keepdim=True)
+                   - (~unknown).sum(-1, keepdim=True).to(scores.dtype).log())  # (B, 1)
+        scores = torch.where(unknown, average, scores)
+    return scores + head

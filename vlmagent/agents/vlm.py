@@ -35,7 +35,7 @@ from vlmagent.agents.heads import (
     VALUE_HEAD_FILE,
     PolicyHead,
     ValueHead,
-    mixed_logits,
+    policy_logits,
 )
 from vlmagent.errors import VlmAgentError
 from vlmagent.models.loading import LoadedModel, load_model
@@ -249,8 +249,8 @@ class VLMAgent(Agent):
         # fp32 logits like every other agent (the scores themselves are float64).
         logits = out.log_likelihoods.float()
         if self.policy_head is not None and self._head_on:
-            logits = mixed_logits(logits, self.policy_head(out.choice_hidden),
-                                  float(self.cfg.policy_mix), float(self.cfg.prior_floor))
+            logits = policy_logits(logits, self.policy_head(out.choice_hidden),
+                                   float(self.cfg.prior_cutoff))
         hidden = out.value_hidden.detach() if self.cfg.detach_value else out.value_hidden
         return logits, self.value_head(hidden)
 
