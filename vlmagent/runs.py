@@ -74,10 +74,16 @@ def ppo_config(agent_kind: str, preset_name: str, overrides: dict[str, Any]) -> 
 
 
 def agent_options(agent_kind: str, preset_name: str, given: dict[str, Any]) -> dict[str, Any]:
-    """The agent settings of a run: the preset's (:data:`AGENT_PRESETS`), then the user's."""
+    """The agent settings of a run: the preset's (:data:`AGENT_PRESETS`), then the user's.
+    A preset's settings of the scoring policy alone (:data:`SCORING_ONLY`, the policy head)
+    are left out for a generating policy."""
+    from vlmagent.agents.config import SCORING_ONLY
     from vlmagent.ppo.config import preset_agent_options
 
-    return {**preset_agent_options(preset_name, agent_kind), **given}
+    preset = preset_agent_options(preset_name, agent_kind)
+    if given.get("policy") == "generate":
+        preset = {k: v for k, v in preset.items() if k not in SCORING_ONLY}
+    return {**preset, **given}
 
 
 def cnn_dry_run_report(

@@ -21,6 +21,8 @@ PAPER_MODEL = "HuggingFaceM4/idefics-9b-instruct"
 DEFAULT_MODEL = "tiny"
 #: The VLM agent's policies: scoring every action (Eq. 1) or writing the action.
 POLICIES = ("score", "generate")
+#: Settings of the scoring policy alone (a generating policy has no fixed action scores).
+SCORING_ONLY = ("policy_head", "prior_cutoff")
 
 
 @dataclass

@@ -335,6 +335,10 @@ PRESETS: dict[str, dict[str, PPOConfig]] = {
             # a run: 1.1e-4 against 8.6e-5; 1e-3 on the top layer: 8e-6, "hardly moved").
             lr=3e-3,
             value_lr=5e-4,
+            # The policy head (AGENT_PRESETS): 1e-3 let it drift (MiniGrid native actions,
+            # 32k steps: the exact KL from the start grew to 3.4 while the return fell), 1e-4
+            # learned half as fast as 3e-4 (README, "Why the policy could not be moved").
+            head_lr=3e-4,
             clip_per_group=True,
             adam_eps=1e-8,
             ent_coef=0.001,
@@ -358,12 +362,15 @@ AGENT_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "paper": {},
         # The value loss stays out of the adapters: its gradient through the shared trunk
         # moved the policy in directions unrelated to return (see the "default" preset).
-        # Adapters on the top layer only (issue 20): the update runs one layer of four
-        # (1.74x the env steps/s of every layer, 101 vs 58 on 1 thread); learning per
-        # CPU-minute was not worse (FrozenLake, 100 paired episodes, about 5 minutes:
-        # every layer -0.010 (t -0.3) at 16,384 steps, the top layer +0.000 (t 0.0) at
-        # 32,768; bench/learning.py --budgets). The paper preset keeps every layer.
-        "default": {"detach_value": True, "lora_layers": 1},
+        # Adapters on the top two layers: the top one alone cannot carry what the labels
+        # ask (oracle cloning on GoToRedBallGrey, held-out states: 0.47 top layer, 0.66
+        # top two, 0.68 every layer; return +0.01, +0.31, +0.32), and the update runs two
+        # layers of four. The policy head, and actions the prior never heard of taken as
+        # unknown (prior_cutoff): where the model's prior is wrong, PPO can still move the
+        # policy (README, "Why the policy could not be moved"). The paper preset keeps
+        # every layer and plain Eq. 1.
+        "default": {"detach_value": True, "lora_layers": 2, "policy_head": True,
+                    "prior_cutoff": 12.0},
     },
 }
 
