@@ -205,3 +205,34 @@ def test_encoding_cache_changes_nothing_and_stays_bounded(tiny_idefics_dir):
     ag.encode_cache_size = 2
     ag.action_log_likelihoods(o)
     assert len(ag._encodings) == 2
+
+
+def test_a_value_head_shipped_with_the_model_is_where_training_starts(tiny_idefics_dir, tmp_path):
+    import shutil
+
+    from safetensors.torch import save_file
+
+    from vlmagent.agents.heads import ValueHead
+
+    model = tmp_path / "model"
+    shutil.copytree(tiny_idefics_dir, model)
+    plain = agent(model)
+    assert plain.value_head_source is None
+    torch.manual_seed(123)
+    shipped = ValueHead(plain.scorer.value_size)
+    save_file({k: v.contiguous() for k, v in shipped.state_dict().items()},
+              str(model / VALUE_HEAD_FILE))
+    loaded = agent(model)
+    assert loaded.value_head_source == str(model / VALUE_HEAD_FILE)
+    with torch.no_grad():
+        h = torch.randn(3, plain.scorer.value_size)
+        assert torch.equal(loaded.value_head(h), shipped(h))
+        assert not torch.equal(plain.value_head(h), shipped(h))
+    # Off, or for another value input, the head starts fresh.
+    assert agent(model, pretrained_value_head=False).value_head_source is None
+    assert agent(model, value_input="mean").value_head_source is None
+    # A head of another width is a one-line error, not a silent fresh start.
+    save_file({k: v.contiguous() for k, v in ValueHead(8).state_dict().items()},
+              str(model / VALUE_HEAD_FILE))
+    with pytest.raises(VlmAgentError, match="does not fit this model's value head"):
+        agent(model)

@@ -68,6 +68,11 @@ class VLMConfig:
     """What the value head reads from the prefix pass: ``last`` (the hidden state of the
     state prompt's last token), ``mean`` (mean over the state prompt's tokens) or
     ``last+mean`` (both, concatenated)."""
+    pretrained_value_head: bool = field(default=True,
+                                        metadata=cli("--no-pretrained-value-head", invert=True))
+    """Start the value head from the one shipped with the model (``value_head.safetensors``
+    beside its weights, as the bundled model has: a critic that already ranks states);
+    off, or a model without one: a fresh random head."""
     detach_value: bool = False
     """Train the value head on a detached hidden state, so the value loss does not move
     the LoRA adapters (only the policy loss does)."""

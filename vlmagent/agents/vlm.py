@@ -125,7 +125,8 @@ class VLMAgent(Agent):
         with a critic that ranks states; only for the input it was trained on (``last``).
         Returns its path, or None."""
         path = Path(source) / VALUE_HEAD_FILE
-        if self.cfg.value_input != "last" or not path.is_file():
+        if (not self.cfg.pretrained_value_head or self.cfg.value_input != "last"
+                or not path.is_file()):
             return None
         from safetensors.torch import load_file
 
