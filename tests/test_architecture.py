@@ -19,11 +19,8 @@ MAX_PPO_FUNCTION_LINES = 80
 MAX_MODULE_LINES = 500
 #: Modules over MAX_MODULE_LINES today, each being split by someone right now. Take one off
 #: when its split lands; never add one (split the module instead). ``testing/`` (the tiny
-#: model builders) is exempt as a whole.
-LONG_MODULES_BEING_SPLIT = {
-    "viewer.py",
-    "pretrain/corpus.py",
-}
+#: model builders) is exempt as a whole. None today.
+LONG_MODULES_BEING_SPLIT: set[str] = set()
 
 
 def _modules() -> dict[str, Path]:
@@ -106,7 +103,8 @@ def test_no_module_imports_one_that_imports_it_back() -> None:
 def test_the_ppo_package_imports_nothing_above_it() -> None:
     modules = _modules()
     above = {"vlmagent.runs", "vlmagent.cli", "vlmagent.grid", "vlmagent.compare",
-             "vlmagent.viewer", "vlmagent.heldout"}
+             "vlmagent.viewer", "vlmagent.viewer_page", "vlmagent.viewer_steps",
+             "vlmagent.heldout"}
     for name, path in modules.items():
         if name.startswith("vlmagent.ppo."):
             assert not _imports(name, path, modules) & above, name

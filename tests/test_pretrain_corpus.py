@@ -385,8 +385,12 @@ def test_pickup_missions_are_paraphrased_but_keep_their_object(corpus) -> None:
     assert missions["pick up"] > 0 and len(missions) >= 6
 
 
-def test_corpus_modules_do_not_import_torch() -> None:
-    code = "import sys, vlmagent.pretrain.corpus; assert 'torch' not in sys.modules"
+CORPUS_MODULES = ("corpus", "corpus_config", "scene_text", "frozenlake_scenes", "minigrid_scenes")
+
+
+@pytest.mark.parametrize("module", CORPUS_MODULES)
+def test_corpus_modules_do_not_import_torch(module: str) -> None:
+    code = f"import sys, vlmagent.pretrain.{module}; assert 'torch' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
