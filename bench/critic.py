@@ -121,6 +121,17 @@ def main() -> None:
             print(f"{args.env}: value input {name:9s} held-out R^2 {r2:+.3f} "
                   f"({len(y)} states, {len(rollout.episodes)} episodes)", flush=True)
         agent.scorer.value_input = agent.cfg.value_input
+        # The hidden state where the actions are predicted (the policy head's input).
+        feats = []
+        for i in range(0, len(y), 32):
+            batch = {k: (v[i:i + 32] if isinstance(v, np.ndarray) else v[i:i + 32])
+                     for k, v in obs.items()}
+            feats.append(agent.scorer.score_encoded(
+                agent._encode(batch["image"], list(batch["text"]))).choice_hidden.numpy())
+        x = np.concatenate(feats).astype(np.float64)
+        r2 = ridge_r2(x[train], y[train], x[~train], y[~train])
+        out["r2_choice"] = round(r2, 3)
+        print(f"{args.env}: the choice token's hidden state held-out R^2 {r2:+.3f}", flush=True)
         held = np.nonzero(~train)[0]
         pred = []
         for i in range(0, len(held), 32):
