@@ -2,8 +2,9 @@
 
 The bundled model is (the model card has the time and the results)::
 
-    python scripts/pretrain_tiny.py --out vlmagent/assets/vlmagent-tiny --samples 80000 \
-        --steps 4000 --hidden 64 --intermediate 256 --threads 1
+    python scripts/pretrain_tiny.py --out vlmagent/assets/vlmagent-tiny --samples 100000 \
+        --steps 6000 --hidden 64 --intermediate 256 --threads 1
+    rm vlmagent/assets/vlmagent-tiny/value_head.safetensors   # not shipped (model card)
 
 ``--init DIR`` continues from a model directory (its tokenizer and weights) instead, for a
 further stage on another corpus seed or mix.
