@@ -42,13 +42,15 @@ DEFAULT_SOURCE_WEIGHTS: dict[str, float] = {
     "BabyAI-PickupLoc-v0": 0.14,
 }
 
+#: (``compare`` is off: with it, a 10% share, and the value loss, the model of 2026-12-20 fit
+#: cloned labels on held-out states far less, see the bundled model's card.)
 DEFAULT_TASK_WEIGHTS: dict[str, float] = {
-    "action": 0.45,
-    "generate": 0.15,
-    "caption": 0.07,
-    "spatial": 0.12,
-    "closer": 0.07,
-    "compare": 0.1,
+    "action": 0.52,
+    "generate": 0.13,
+    "caption": 0.09,
+    "spatial": 0.13,
+    "closer": 0.09,
+    "compare": 0.0,
     "trap": 0.04,
 }
 
@@ -92,7 +94,7 @@ class CorpusConfig:
     """Samples drawn from one map or env reset, each with its own agent pose and task."""
     max_premoves: int = 6
     """MiniGrid: up to this many random macros move the agent away from the reset pose."""
-    facing_prob: float = 0.3
+    facing_prob: float = 0.2
     """MiniGrid: chance that the agent is put right in front of an object (target or not)."""
     facing_target_prob: float = 0.15
     """MiniGrid: chance that the agent is put right in front of a target of its mission (the

@@ -78,7 +78,7 @@ class PretrainConfig:
     """Side at which corpus scenes are rendered (the envs' default observation size)."""
     log_every: int = 50
     """Steps between log lines."""
-    value_coef: float = 1.0
+    value_coef: float = 0.0
     """Weight of the value head's squared error on the ``action`` samples' value targets
     (:attr:`vlmagent.pretrain.corpus.Sample.value`) in the loss; the head is shipped with
     the model (``value_head.safetensors``). 0: no value head."""
