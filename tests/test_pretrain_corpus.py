@@ -249,7 +249,8 @@ def test_samples_are_well_formed(corpus) -> None:
     for s in corpus:
         assert s.image.dtype == np.uint8 and s.image.shape == (32, 32, 3)
         assert "<image>" not in s.prompt and s.prompt and s.answer
-    assert set(Counter(s.task for s in corpus)) == set(TASK_NAMES)
+    assert set(Counter(s.task for s in corpus)) == {
+        t for t in TASK_NAMES if CorpusConfig().task_weights.get(t, 0) > 0}
     assert Counter(s.task for s in corpus).most_common(1)[0][0] == "action"
     assert generate_corpus(4, seed=0, image_size=48)[0].image.shape == (48, 48, 3)
 
@@ -422,7 +423,9 @@ def test_generate_samples_are_the_generating_prompt_and_a_valid_optimal_answer(c
     assert seen["located"] > 50 and seen["absent"] > 0
 
 
-def test_compare_answers_name_the_object_ahead(corpus) -> None:
+def test_compare_answers_name_the_object_ahead() -> None:
+    weights = {**CorpusConfig().task_weights, "compare": 0.3}  # off by default
+    corpus = generate_corpus(1500, seed=5, config=CorpusConfig(task_weights=weights))
     answers = Counter()
     for s in corpus:
         if s.task != "compare":
