@@ -237,7 +237,7 @@ def split_child(env: str, lora_layers: int, steps: int) -> dict:
 def split(steps: int) -> list[dict]:
     rows = []
     for env in ("frozenlake", "fetch", "gotoredballgrey"):
-        for layers in (0, 1):
+        for layers in (0, 1, 2):
             proc = subprocess.run(
                 [sys.executable, __file__, "--split-child", env, str(layers), str(steps),
                  "--threads", str(torch.get_num_threads())],
@@ -248,7 +248,8 @@ def split(steps: int) -> list[dict]:
     print("| env | adapters | env steps/s | rollout s | update s | update share |")
     print("|---|---|---|---|---|---|")
     for r in rows:
-        where = "every layer" if r["lora_layers"] == 0 else f"top {r['lora_layers']}"
+        where = ("every layer" if r["lora_layers"] == 0
+                 else f"top {r['lora_layers']}" + (" (default)" if r["lora_layers"] == 2 else ""))
         share = r["update_s"] / max(r["rollout_s"] + r["update_s"], 1e-9)
         print(f"| {r['env']} | {where} | {r['sps']} | {r['rollout_s']} | {r['update_s']} "
               f"| {share:.0%} |")
