@@ -23,6 +23,7 @@ from vlmagent.errors import VlmAgentError
 from vlmagent.models.families import family_for_model_type
 from vlmagent.models.loading import load_model
 from vlmagent.models.lora import apply_lora
+from vlmagent.ppo.config import AGENT_PRESETS
 from vlmagent.prompts import PromptBuilder
 from vlmagent.scoring import ActionScorer
 
@@ -200,8 +201,9 @@ def test_dry_run_on_the_published_configs_counts_the_real_model(name, cls, publi
     h, q, kv = text.hidden_size, text.num_attention_heads * head, text.num_key_value_heads * head
     per_layer = 64 * ((h + q) + 2 * (h + kv))
     assert report["lora_params"] == text.num_hidden_layers * per_layer
-    # The default preset: the top layer only.
-    assert dry_run()["lora_params"] == per_layer
+    # The default preset: the top ``lora_layers`` layers only.
+    kept = AGENT_PRESETS["vlm"]["default"]["lora_layers"]
+    assert dry_run()["lora_params"] == kept * per_layer
     with torch.device("meta"):
         head = ValueHead(h)
     assert report["value_head_params"] == sum(p.numel() for p in head.parameters())
