@@ -248,3 +248,22 @@ def test_each_process_loads_onto_its_own_gpu(tiny_idefics_dir, monkeypatch, quan
     monkeypatch.setenv("LOCAL_RANK", "4")
     with pytest.raises(VlmAgentError, match="LOCAL_RANK=4 has no GPU"):
         resolve_device("auto")
+
+
+def test_the_kernels_offline_note_is_dropped_and_other_warnings_pass(caplog):
+    """With ``HF_HUB_OFFLINE=1`` the ``kernels`` package (loaded with bitsandbytes) warns
+    "Skipping publisher trust check ..." on every load; after :func:`quiet_libraries` that
+    note, from the package's own function, no longer reaches the terminal, and any other
+    warning of the same logger still does."""
+    import logging
+
+    hf_hub = pytest.importorskip("kernels._internals.hf_hub")
+    from vlmagent.models.loading import quiet_libraries
+
+    quiet_libraries()
+    with caplog.at_level(logging.WARNING):
+        hf_hub._check_trust_remote_code("kernels-community/quantization-bitsandbytes",
+                                        local_files_only=True, trust_remote_code=False)
+        logging.getLogger(hf_hub.__name__).warning("a real problem")
+    messages = [r.getMessage() for r in caplog.records]
+    assert messages == ["a real problem"]
