@@ -193,6 +193,9 @@ def main() -> None:
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="a VLMConfig field for the VLM cells (e.g. policy_head=true)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
+    parser.add_argument("--agents", default=",".join(LABELS),
+                        help="run only these agents' cells now (e.g. cnn,random: they do not "
+                             "depend on the VLM); the paired report needs all four")
     parser.add_argument("--out", type=Path, default=Path("runs/grid/learnability"))
     parser.add_argument("--plot", type=Path, nargs="+", help="draw these --out folders")
     parser.add_argument("--figure", type=Path, default=Path("learnability.png"))
@@ -220,15 +223,28 @@ def main() -> None:
         sys.exit(str(err))
     env_options = {} if args.actions is None else {"actions": args.actions}
     envs = args.env or ["fetch", "gotoredballgrey"]
+    agents = [a.strip() for a in args.agents.split(",") if a.strip()]
+    if not agents or set(agents) - set(LABELS):
+        sys.exit(f"--agents: a comma-separated subset of {', '.join(LABELS)}")
     every = math.gcd(*budgets)
     t0 = time.perf_counter()
     with contextlib.redirect_stdout(io.StringIO()):  # BabyAI's "Sampling rejected"
-        done = run_grid(args.out, envs, list(LABELS), args.seeds, total_steps=args.total_steps,
+        done = run_grid(args.out, envs, agents, args.seeds, total_steps=args.total_steps,
                         episodes=args.episodes, model=args.model, env_options=env_options,
                         ppo_overrides={"checkpoint_every": every, "final_eval_episodes": 0},
                         vlm_options=vlm_options)
     if done.interrupted is not None:
         sys.exit(f"interrupted: {done.interrupted.message}")
+    if set(agents) != set(LABELS):
+        from vlmagent.grid import plan
+
+        for cell in plan(args.out, envs, [a for a in agents if a in TRAINED], args.seeds):
+            for budget in budgets:
+                step, returns = budget_returns(cell, budget, args.episodes, env_options)
+                print(f"{cell.env} {cell.agent} seed {cell.seed} at {step} steps: "
+                      f"{np.mean(returns):.3f}", flush=True)
+        print(f"ran {', '.join(agents)} only: run again without --agents for the paired report")
+        return
     rows = []
     for env in envs:
         curve = measure(env, args.out, args.seeds, budgets, args.episodes, env_options)
