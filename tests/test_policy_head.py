@@ -57,7 +57,7 @@ def test_the_head_learns_an_unknown_action():
     scores = torch.tensor([[0.0, -3.0] + [-120.0] * 5])
     head = torch.zeros(1, 7, requires_grad=True)
     p = torch.softmax(policy_logits(scores, head, 12.0), -1)
-    assert float(p[0, 3]) > 0.05  # tried from the start (it was e^-120)
+    assert float(p[0, 3].detach()) > 0.05  # tried from the start (it was e^-120)
     torch.log(p[0, 3]).backward()
     assert head.grad[0, 3] > 0.5 and torch.isfinite(head.grad).all()
 
