@@ -238,12 +238,17 @@ def main() -> None:
     if set(agents) != set(LABELS):
         from vlmagent.grid import plan
 
+        cells = []
         for cell in plan(args.out, envs, [a for a in agents if a in TRAINED], args.seeds):
             for budget in budgets:
                 step, returns = budget_returns(cell, budget, args.episodes, env_options)
                 print(f"{cell.env} {cell.agent} seed {cell.seed} at {step} steps: "
                       f"{np.mean(returns):.3f}", flush=True)
+                cells.append({"env": cell.env, "agent": cell.agent, "seed": cell.seed,
+                              "budget": budget, "global_step": step,
+                              "mean_return": float(np.mean(returns))})
         print(f"ran {', '.join(agents)} only: run again without --agents for the paired report")
+        print(json.dumps({"agents": agents, "cells": cells}))
         return
     rows = []
     for env in envs:
