@@ -85,9 +85,9 @@ class VLMConfig:
     """With ``--policy-head``: an action whose Eq. 1 score is more than this many nats
     below the state's best is taken as unknown to the model, not judged by it (action texts
     the bundled model never saw score 12 to about 100 nats down; on the paper's envs none of
-    its actions is ever 10 below: bench/priors.py), and scored as the state's average known action, so PPO tries
-    and learns it; 0: off. A state with no unknown action is scored as without it; the
-    starting (zero-shot) policy is Eq. 1 as it is."""
+    its actions is ever 10 below: bench/priors.py), and scored as the state's average known
+    action, so PPO tries and learns it; 0: off. A state with no unknown action is scored as
+    without it; the starting (zero-shot) policy is Eq. 1 as it is."""
     policy: str = "score"
     """``score``: the softmax over each action's log-likelihood (Eq. 1, the paper's);
     ``generate``: the model writes ``<think>...</think><answer>ACTION</answer>`` and the
