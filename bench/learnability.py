@@ -20,7 +20,9 @@ does not read), so an interrupted bench continues where it stopped, runs include
 Printed per env and budget: each agent's mean return over seeds (± std), VLM-PPO minus
 CNN-PPO and VLM-PPO minus zero-shot, paired over every seed's episodes (with t and the
 95% interval), and each seed's own difference. ``OUT/ENV/learnability.json`` holds it all;
-the last line is one JSON object.
+the last line is one JSON object. Two of these on one ``--out`` share its cells: a run
+another process is training is left to it (its folder's lock), so each core can take a
+seed (``OMP_NUM_THREADS=1 ... --threads 1`` each).
 """
 
 from __future__ import annotations
@@ -235,11 +237,16 @@ def main() -> None:
                         vlm_options=vlm_options)
     if done.interrupted is not None:
         sys.exit(f"interrupted: {done.interrupted.message}")
-    if set(agents) != set(LABELS):
+    busy = {(c.env, c.agent, c.seed) for c in done.busy}
+    for env, agent, seed in sorted(busy):
+        print(f"{env} {agent} seed {seed}: being trained by another process, left to it")
+    if set(agents) != set(LABELS) or busy:
         from vlmagent.grid import plan
 
         cells = []
         for cell in plan(args.out, envs, [a for a in agents if a in TRAINED], args.seeds):
+            if (cell.env, cell.agent, cell.seed) in busy:
+                continue
             for budget in budgets:
                 step, returns = budget_returns(cell, budget, args.episodes, env_options)
                 print(f"{cell.env} {cell.agent} seed {cell.seed} at {step} steps: "
@@ -247,8 +254,10 @@ def main() -> None:
                 cells.append({"env": cell.env, "agent": cell.agent, "seed": cell.seed,
                               "budget": budget, "global_step": step,
                               "mean_return": float(np.mean(returns))})
-        print(f"ran {', '.join(agents)} only: run again without --agents for the paired report")
-        print(json.dumps({"agents": agents, "cells": cells}))
+        print(f"ran {', '.join(agents)} only: run again without --agents for the paired report"
+              if not busy else "run again when the other process is done for the paired report")
+        print(json.dumps({"agents": agents, "cells": cells,
+                          "busy": [list(b) for b in sorted(busy)]}))
         return
     rows = []
     for env in envs:

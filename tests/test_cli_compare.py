@@ -118,3 +118,41 @@ def test_ctrl_c_stops_the_grid_at_the_interrupted_cell(tmp_path, default_sigint)
     assert any((grid / "frozenlake" / "cnn-seed1" / "checkpoints").iterdir())
     assert not (grid / "frozenlake" / "cnn-seed2").exists()
     assert not (grid / "frozenlake" / "cnn-eval-seed1").exists()
+
+
+def test_a_run_another_process_trains_is_left_to_it(tmp_path, monkeypatch) -> None:
+    """Two grids on one folder share its cells: a train cell whose run folder's lock is held
+    elsewhere is skipped (and its folder kept, also when it has no checkpoint yet), and
+    compare says so with exit code 75 instead of comparing a grid that is not complete."""
+    from vlmagent import grid
+    from vlmagent.ppo.runio import RunLock
+
+    out = tmp_path / "g"
+    (cell,) = grid.plan(out, ["frozenlake"], ["cnn"], 1)
+    lock = RunLock(cell.path).acquire()  # another open file: flock treats it as another holder
+    try:
+        (cell.path / "config.json").write_text("{}")  # started, no checkpoint yet
+        assert RunLock(cell.path).holder() == str(os.getpid())
+        assert cell.state() == "new"
+        done = grid.run_grid(out, ["frozenlake"], ["cnn"], 1, total_steps=1024, episodes=2)
+        assert [c.path for c in done.busy] == [cell.path] and done.interrupted is None
+        # The look and the lock race: run_cell itself refuses to clear a live run's folder.
+        real, looks = grid._holder, []
+
+        def late_holder(c):  # run_grid's look misses the holder; run_cell's check sees it
+            looks.append(c)
+            return None if len(looks) == 1 else real(c)
+
+        monkeypatch.setattr(grid, "_holder", late_holder)
+        done = grid.run_grid(out, ["frozenlake"], ["cnn"], 1, total_steps=1024, episodes=2)
+        assert [c.path for c in done.busy] == [cell.path]
+        assert (cell.path / "config.json").read_text() == "{}"
+        monkeypatch.undo()
+        res = invoke("compare", "--env", "frozenlake", "--agents", "cnn", "--seeds", "1",
+                     "--out", out, "--total-steps", "1024", "--episodes", "2")
+        assert res.exit_code == 75, res.output
+        assert "being trained by another process" in res.output
+    finally:
+        lock.release()
+    assert RunLock(cell.path).holder() is None
+    assert (cell.path / ".lock").read_text() == str(os.getpid())  # the look wrote nothing

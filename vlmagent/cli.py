@@ -464,6 +464,10 @@ def compare(
             typer.echo(f"{done.interrupted.message}\ngrid stopped; run the same command to "
                        "continue")
             raise typer.Exit(130)
+        if done.busy:
+            typer.echo(f"{len(done.busy)} run(s) of the grid are being trained by another "
+                       "process; run the same command when they finish to compare", err=True)
+            raise typer.Exit(75)  # EX_TEMPFAIL: try again later
         paths = [grid_dir] + list(run_dirs or [])
     else:
         if not run_dirs:

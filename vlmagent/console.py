@@ -248,6 +248,7 @@ class GridBars:
         from rich.progress import Progress
 
         self.progress = Progress(*progress_columns(), console=make_console(), disable=quiet)
+        self.quiet = quiet
         self.overall: Any = None
         self.task: Any = None
 
@@ -273,3 +274,10 @@ class GridBars:
     def finished(self, cell: Any) -> None:
         self.progress.remove_task(self.task)
         self.progress.advance(self.overall)
+
+    def busy(self, cell: Any, holder: str) -> None:
+        if self.task is not None and self.task in self.progress.task_ids:
+            self.progress.remove_task(self.task)
+        if not self.quiet:
+            self.progress.console.print(f"{cell.env} {cell.agent} seed {cell.seed}: being "
+                                        f"trained by pid {holder}, left to it")

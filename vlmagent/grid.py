@@ -24,13 +24,13 @@ from __future__ import annotations
 import contextlib
 import shutil
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
 from vlmagent.agents import kind_options
 from vlmagent.agents.lineup import GRID_AGENTS, GridAgent
-from vlmagent.errors import VlmAgentError
+from vlmagent.errors import RunInUse, VlmAgentError
 from vlmagent.rundir import RunDir, has_result
 
 
@@ -134,6 +134,10 @@ def run_cell(
                                             on_update=on_update)
         elif state == "new":
             if cell.path.exists():  # a run that died before its first checkpoint: start over
+                holder = _holder(cell)
+                if holder is not None:  # ... unless it is alive, before its first checkpoint
+                    raise RunInUse(f"{cell.path} is in use by a running training (pid "
+                                   f"{holder})")
                 shutil.rmtree(cell.path)
             config = runs.ppo_config(
                 cell.kind, preset,
@@ -183,6 +187,9 @@ class GridProgress(Protocol):
     def finished(self, cell: Cell) -> None:
         """The cell is made."""
 
+    def busy(self, cell: Cell, holder: str) -> None:
+        """The cell's run is being trained by another process (pid ``holder``): left to it."""
+
 
 @dataclass
 class GridRun:
@@ -191,6 +198,9 @@ class GridRun:
     cells: list[Cell]
     interrupted: Any = None
     """The TrainResult of the cell that was stopped (Ctrl-C, SIGTERM), else None."""
+    busy: list[Cell] = field(default_factory=list)
+    """Train cells another live process was training (their run folder's lock was held):
+    left to it, so that two grids started on one folder share its cells."""
 
 
 def run_grid(
@@ -217,7 +227,14 @@ def run_grid(
     todo = [c for c in cells if c.state() != "done"]
     if progress is not None:
         progress.planned(cells, todo)
+    busy: list[Cell] = []
     for cell in todo:
+        holder = _holder(cell)
+        if holder is not None:
+            busy.append(cell)
+            if progress is not None:
+                progress.busy(cell, holder)
+            continue
         unit = total_steps if cell.trains else episodes
         if progress is not None:
             progress.started(cell, unit)
@@ -230,11 +247,25 @@ def run_grid(
             if progress is not None:
                 progress.advanced(cell, done, episodes)
 
-        result = run_cell(cell, total_steps=total_steps, episodes=episodes, model=model,
-                          env_options=env_options, on_update=on_update, on_episode=on_episode,
-                          ppo_overrides=ppo_overrides, vlm_options=vlm_options)
+        try:
+            result = run_cell(cell, total_steps=total_steps, episodes=episodes, model=model,
+                              env_options=env_options, on_update=on_update,
+                              on_episode=on_episode, ppo_overrides=ppo_overrides,
+                              vlm_options=vlm_options)
+        except RunInUse:  # another grid took the run between the look and the lock
+            busy.append(cell)
+            if progress is not None:
+                progress.busy(cell, _holder(cell) or "another process")
+            continue
         if getattr(result, "interrupted", False):
-            return GridRun(cells, interrupted=result)
+            return GridRun(cells, interrupted=result, busy=busy)
         if progress is not None:
             progress.finished(cell)
-    return GridRun(cells)
+    return GridRun(cells, busy=busy)
+
+
+def _holder(cell: Cell) -> str | None:
+    """The pid of another process training ``cell``'s run now, else None."""
+    from vlmagent.ppo.runio import RunLock
+
+    return RunLock(cell.path).holder() if cell.trains else None

@@ -29,7 +29,7 @@ from typing import Any
 from safetensors import SafetensorError
 
 from vlmagent.checkpoint import save_checkpoint
-from vlmagent.errors import VlmAgentError
+from vlmagent.errors import RunInUse, VlmAgentError
 from vlmagent.fileio import json_safe, write_error, write_text_atomic
 from vlmagent.provenance import provenance
 from vlmagent.rundir import RunDir
@@ -69,7 +69,7 @@ class RunLock:
             fh.seek(0)
             holder = fh.read().strip() or "another process"
             fh.close()
-            raise VlmAgentError(
+            raise RunInUse(
                 f"{self.path.parent} is in use by a running training (pid {holder}); "
                 "wait for it to finish or pick another --out"
             ) from None
@@ -79,6 +79,23 @@ class RunLock:
         fh.flush()
         self._fh = fh
         return self
+
+    def holder(self) -> str | None:
+        """The pid (as written) of another live process holding the lock, else None.
+        Takes and writes nothing: a free lock is tried and let go at once."""
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover  (not POSIX: no lock)
+            return None
+        if not self.path.is_file():
+            return None
+        with self.path.open("r") as fh:
+            try:
+                fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                return fh.read().strip() or "another process"
+            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+        return None
 
     def release(self) -> None:
         if self._fh is not None:
