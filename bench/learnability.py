@@ -143,39 +143,65 @@ def report(curve: dict[str, Any]) -> None:
               + ", ".join(f"{d:+.3f}" for d in vz["seeds"]), flush=True)
 
 
+def _macro_panel(ax: Any, curve: dict[str, Any]) -> None:
+    """A ``bench/learning.py --budgets`` curve (VLM-PPO against zero-shot only, pooled over
+    its seeds): the trained policy's return with the 95% interval of its paired
+    improvement, zero-shot as a line."""
+    pts = curve["points"]
+    x = [p["budget"] for p in pts]
+    y = np.array([p["mean_a"] for p in pts])
+    zs = float(np.mean([p["mean_b"] for p in pts]))  # the same episodes at every budget
+    lo = np.array([p["ci95"][0] for p in pts])
+    hi = np.array([p["ci95"][1] for p in pts])
+    diff = np.array([p["mean_diff"] for p in pts])
+    ax.errorbar(x, y, yerr=[diff - lo, hi - diff], marker="o", color="C0", capsize=3,
+                label=f"{LABELS['vlm']} (95% interval of the paired gain)")
+    ax.axhline(zs, color="C2", ls="--", lw=1, label=LABELS["zeroshot"])
+    ax.set_title(f"{curve['env']} (macro actions; CNN-PPO not run)", fontsize=10)
+    ax.set_ylabel(f"return ({len(curve['seeds'])} seeds x {curve['episodes']} episodes)")
+
+
+def _grid_panel(ax: Any, curve: dict[str, Any]) -> None:
+    """A learnability curve: each trained agent's mean return over seeds (± 1 std),
+    zero-shot and random as bands."""
+    x = [p["budget"] for p in curve["points"]]
+    for k, agent in enumerate(TRAINED):
+        y = np.array([p[agent]["mean"] for p in curve["points"]])
+        sd = np.array([p[agent]["std"] for p in curve["points"]])
+        ax.plot(x, y, marker="o", color=f"C{k}", label=LABELS[agent])
+        ax.fill_between(x, y - sd, y + sd, color=f"C{k}", alpha=0.2)
+    for k, level in enumerate(("zeroshot", "random")):
+        lv = curve["levels"][level]
+        ax.axhline(lv["mean"], color=f"C{k + 2}", ls="--", lw=1, label=LABELS[level])
+        ax.axhspan(lv["mean"] - lv["std"], lv["mean"] + lv["std"], color=f"C{k + 2}",
+                   alpha=0.1)
+    ax.set_title(curve["label"], fontsize=10)
+    ax.set_ylabel(f"return ({curve['seeds']} seeds x {curve['episodes']} episodes)")
+
+
 def plot(outs: list[Path], figure: Path) -> None:
-    """One panel per env of ``outs``: each trained agent's mean return over seeds (± 1 std)
-    against env steps, zero-shot and random as bands."""
+    """One panel per env of ``outs``: this bench's curves (``ENV/learnability.json``) and
+    ``bench/learning.py --budgets`` curves (``ENV/curve.json``, the macro envs' VLM-PPO)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    curves = [json.loads(p.read_text())
+    panels = [(_grid_panel, json.loads(p.read_text()))
               for o in outs for p in sorted(o.glob("*/learnability.json"))]
-    if not curves:
-        sys.exit(f"no learnability.json under {', '.join(map(str, outs))}")
-    cols = min(3, len(curves))
-    rows = math.ceil(len(curves) / cols)
+    panels += [(_macro_panel, json.loads(p.read_text()))
+               for o in outs for p in sorted(o.glob("*/curve.json"))]
+    if not panels:
+        sys.exit(f"no learnability.json or curve.json under {', '.join(map(str, outs))}")
+    cols = min(3, len(panels))
+    rows = math.ceil(len(panels) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(4.4 * cols, 3.4 * rows), squeeze=False)
-    for ax, curve in zip(axes.flat, curves, strict=False):
-        x = [p["budget"] for p in curve["points"]]
-        for k, agent in enumerate(TRAINED):
-            y = np.array([p[agent]["mean"] for p in curve["points"]])
-            sd = np.array([p[agent]["std"] for p in curve["points"]])
-            ax.plot(x, y, marker="o", color=f"C{k}", label=LABELS[agent])
-            ax.fill_between(x, y - sd, y + sd, color=f"C{k}", alpha=0.2)
-        for k, level in enumerate(("zeroshot", "random")):
-            lv = curve["levels"][level]
-            ax.axhline(lv["mean"], color=f"C{k + 2}", ls="--", lw=1, label=LABELS[level])
-            ax.axhspan(lv["mean"] - lv["std"], lv["mean"] + lv["std"], color=f"C{k + 2}",
-                       alpha=0.1)
+    for ax, (draw, curve) in zip(axes.flat, panels, strict=False):
+        draw(ax, curve)
         ax.set_xscale("log", base=2)
-        ax.set_title(curve["label"], fontsize=10)
         ax.set_xlabel("env steps")
-        ax.set_ylabel(f"return ({curve['seeds']} seeds x {curve['episodes']} episodes)")
         ax.legend(fontsize=7)
-    for ax in list(axes.flat)[len(curves):]:
+    for ax in list(axes.flat)[len(panels):]:
         ax.set_visible(False)
     fig.tight_layout()
     figure.parent.mkdir(parents=True, exist_ok=True)
