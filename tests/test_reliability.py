@@ -17,7 +17,7 @@ import torch
 from vlmagent.agents.cnn import CNNAgent
 from vlmagent.checkpoint import rebuild_agent
 from vlmagent.envs import action_names
-from vlmagent.errors import VlmAgentError
+from vlmagent.errors import RunInUse, VlmAgentError
 from vlmagent.ppo.config import preset
 from vlmagent.ppo.runio import RunLock, truncate_jsonl
 from vlmagent.ppo.trainer import TIMING_KEYS, resume, train
@@ -51,13 +51,15 @@ def lines(run):
 def test_a_second_writer_is_refused_while_the_first_holds_the_folder(tmp_path):
     run = tmp_path / "run"
     with RunLock(run):
-        with pytest.raises(VlmAgentError, match=rf"in use by a running training \(pid {os.getpid()}"):
+        # RunInUse (a VlmAgentError) through the trainer too: a grid leaves such a run to its
+        # holder (tests/test_cli_compare.py).
+        with pytest.raises(RunInUse, match=rf"in use by a running training \(pid {os.getpid()}"):
             train(agent(), EMPTY, config(), run, env_options=SMALL)
         assert not (run / "config.json").exists()  # the refused writer wrote nothing
     # Released (as when the first process exits, however it exits): the folder is free.
     assert train(agent(), EMPTY, config(total_steps=64), run, env_options=SMALL).status == (
         "completed")
-    with RunLock(run), pytest.raises(VlmAgentError, match="in use"):
+    with RunLock(run), pytest.raises(RunInUse, match="in use"):
         resume(run)
 
 

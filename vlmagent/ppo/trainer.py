@@ -78,7 +78,7 @@ from vlmagent import threads
 from vlmagent.agents import build_agent
 from vlmagent.agents.base import Agent
 from vlmagent.checkpoint import rebuild_agent
-from vlmagent.errors import VlmAgentError
+from vlmagent.errors import RunInUse, VlmAgentError
 from vlmagent.evaluate import success_rate
 from vlmagent.fileio import json_safe
 from vlmagent.ppo.advantages import Advantages
@@ -420,10 +420,11 @@ def _locked(run_dir: RunDir, acc: Any, fresh: bool) -> Iterator[None]:
         try:
             lock.acquire()
         except VlmAgentError as exc:
-            error = str(exc)
+            error = (isinstance(exc, RunInUse), str(exc))
     error = broadcast_object(error, acc.num_processes)
     if error:
-        raise VlmAgentError(error)
+        in_use, message = error
+        raise (RunInUse if in_use else VlmAgentError)(message)
     try:
         if fresh:
             taken = run_dir.config.exists()
