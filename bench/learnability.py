@@ -219,7 +219,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=100, help="eval episodes per seed")
     parser.add_argument("--model", default=None, help="the VLM (default: the bundled model)")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                        help="a VLMConfig field for the VLM cells (e.g. policy_head=true)")
+                        help="a VLMConfig field for the VLM cells (e.g. policy_head=true) or "
+                             "a PPOConfig field for both trained agents (anneal_lr=true)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     parser.add_argument("--agents", default=",".join(LABELS),
                         help="run only these agents' cells now (e.g. cnn,random: they do not "
@@ -238,6 +239,7 @@ def main() -> None:
     from vlmagent.errors import VlmAgentError
     from vlmagent.fileio import write_json_atomic
     from vlmagent.grid import run_grid
+    from vlmagent.ppo.config import PPOConfig
     from vlmagent.settings import assignments
 
     if args.threads:
@@ -246,7 +248,7 @@ def main() -> None:
     if not budgets or budgets[-1] > args.total_steps:
         sys.exit("--budgets must be given and not exceed --total-steps")
     try:
-        (vlm_options,) = assignments(args.set, VLMConfig)
+        ppo_options, vlm_options = assignments(args.set, PPOConfig, VLMConfig)
     except VlmAgentError as err:
         sys.exit(str(err))
     env_options = {} if args.actions is None else {"actions": args.actions}
@@ -259,7 +261,8 @@ def main() -> None:
     with contextlib.redirect_stdout(io.StringIO()):  # BabyAI's "Sampling rejected"
         done = run_grid(args.out, envs, agents, args.seeds, total_steps=args.total_steps,
                         episodes=args.episodes, model=args.model, env_options=env_options,
-                        ppo_overrides={"checkpoint_every": every, "final_eval_episodes": 0},
+                        ppo_overrides={**ppo_options, "checkpoint_every": every,
+                                       "final_eval_episodes": 0},
                         vlm_options=vlm_options)
     if done.interrupted is not None:
         sys.exit(f"interrupted: {done.interrupted.message}")
