@@ -130,6 +130,37 @@ def measure(env: str, out: Path, seeds: int, budgets: list[int], episodes: int,
             "folder": str(cells[("vlm", 1)].path.parent)}
 
 
+def against(env: str, out: Path, base: Path, seeds: int, budgets: list[int], episodes: int,
+            env_options: dict[str, Any]) -> dict[str, Any]:
+    """VLM-PPO of grid ``out`` minus VLM-PPO of grid ``base`` (another setting, the same
+    cells otherwise) at every budget, paired: a cell's evaluation episodes are its seed's
+    in both folders."""
+    from vlmagent.grid import plan
+    from vlmagent.stats import paired_diff
+
+    ours, theirs = (plan(folder, [env], ["vlm"], seeds) for folder in (out, base))
+    points = []
+    for budget in budgets:
+        a = {c.seed: budget_returns(c, budget, episodes, env_options)[1] for c in ours}
+        b = {c.seed: budget_returns(c, budget, episodes, env_options)[1] for c in theirs}
+        pooled = paired_diff([x for s in sorted(a) for x in a[s]],
+                             [x for s in sorted(b) for x in b[s]])
+        points.append({"budget": budget, **pooled.to_dict(),
+                       "seeds": [paired_diff(a[s], b[s]).mean_diff for s in sorted(a)]})
+    return {"env": env, "env_options": env_options, "out": str(out), "base": str(base),
+            "seeds": seeds, "episodes": episodes, "points": points,
+            "folder": str(ours[0].path.parent)}
+
+
+def report_against(cmp: dict[str, Any]) -> None:
+    print(f"{env_label(cmp['env'], cmp['env_options'])}: VLM-PPO of {cmp['out']} minus VLM-PPO "
+          f"of {cmp['base']} ({cmp['seeds']} seeds x {cmp['episodes']} paired episodes)")
+    for p in cmp["points"]:
+        print(f"  {p['budget']:>7} steps: {p['mean_a']:.3f} vs {p['mean_b']:.3f}, "
+              f"{p['mean_diff']:+.3f} (t {p['t']:.1f}); per seed "
+              + ", ".join(f"{d:+.3f}" for d in p["seeds"]), flush=True)
+
+
 def report(curve: dict[str, Any]) -> None:
     lv = curve["levels"]
     print(f"{curve['label']}: zero-shot {lv['zeroshot']['mean']:.3f}, random "
@@ -226,6 +257,9 @@ def main() -> None:
                         help="run only these agents' cells now (e.g. cnn,random: they do not "
                              "depend on the VLM); the paired report needs all four")
     parser.add_argument("--out", type=Path, default=Path("runs/grid/learnability"))
+    parser.add_argument("--against", type=Path, default=None, metavar="BASE",
+                        help="only compare: VLM-PPO of --out minus VLM-PPO of grid BASE (the "
+                             "same cells with another setting), paired, at every budget")
     parser.add_argument("--plot", type=Path, nargs="+", help="draw these --out folders")
     parser.add_argument("--figure", type=Path, default=Path("learnability.png"))
     args = parser.parse_args()
@@ -256,6 +290,13 @@ def main() -> None:
     agents = [a.strip() for a in args.agents.split(",") if a.strip()]
     if not agents or set(agents) - set(LABELS):
         sys.exit(f"--agents: a comma-separated subset of {', '.join(LABELS)}")
+    if args.against is not None:
+        for env in envs:
+            cmp = against(env, args.out, args.against, args.seeds, budgets, args.episodes,
+                          env_options)
+            write_json_atomic(Path(cmp["folder"]) / f"against-{args.against.name}.json", cmp)
+            report_against(cmp)
+        return
     every = math.gcd(*budgets)
     t0 = time.perf_counter()
     with contextlib.redirect_stdout(io.StringIO()):  # BabyAI's "Sampling rejected"
