@@ -335,6 +335,11 @@ PRESETS: dict[str, dict[str, PPOConfig]] = {
             # a run: 1.1e-4 against 8.6e-5; 1e-3 on the top layer: 8e-6, "hardly moved").
             lr=3e-3,
             value_lr=5e-4,
+            # Annealed to 0 over the run, as CleanRL's: at a constant 3e-3 the native-action
+            # GoToRedBallGrey policy peaked at 32k steps and fell back (the exact KL from the
+            # start jumping from 0.9 to 3-6 after 65k); annealed, 131k steps, 3 seeds x 100
+            # paired episodes: README, "Where the prior is wrong".
+            anneal_lr=True,
             # The policy head (AGENT_PRESETS): 1e-3 let it drift (MiniGrid native actions,
             # 32k steps: the exact KL from the start grew to 3.4 while the return fell), 1e-4
             # learned half as fast as 3e-4 (README, "Why the policy could not be moved").
