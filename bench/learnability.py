@@ -71,11 +71,17 @@ def budget_returns(cell: Any, budget: int, episodes: int, env_options: dict[str,
     kept = cell.path.parent / "curves" / f"{cell.agent}-seed{cell.seed}" / f"step-{step}.json"
     if kept.is_file():
         return step, _returns(kept)
+    elapsed = _elapsed_minutes(lines).get(step, float("nan"))
+    final = cell.eval_path / "result.json"  # the grid's evaluation of the final policy:
+    if path == run.final and final.is_file():  # the same episodes, already played
+        done = json.loads(final.read_text())
+        if done.get("global_step") == step and len(done.get("returns", ())) == episodes:
+            write_json_atomic(kept, {**done, "budget": budget, "train_minutes": elapsed})
+            return step, _returns(kept)
     agent, _ = runs.load_for_eval(path)
     with contextlib.redirect_stdout(io.StringIO()):  # BabyAI's "Sampling rejected"
         stats = evaluate(agent, cell.env, episodes=episodes, seed=cell.seed,
                          env_options=env_options)
-    elapsed = _elapsed_minutes(lines).get(step, float("nan"))
     write_json_atomic(kept, {"env": cell.env, "env_options": env_options, "agent": cell.agent,
                              "seed": cell.seed, "global_step": step, "budget": budget,
                              "train_minutes": elapsed, **stats.to_dict()})
