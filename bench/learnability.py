@@ -65,10 +65,15 @@ def budget_returns(cell: Any, budget: int, episodes: int, env_options: dict[str,
 
     run = RunDir(cell.path)
     lines = [json.loads(x) for x in run.metrics.read_text().splitlines() if x.strip()]
-    ckpts = [(int(p.name.split("-")[1]), p) for p in run.steps()]
-    ckpts.append((int(lines[-1]["global_step"]), run.final))
-    step, path = min(((s, p) for s, p in ckpts if s >= budget), key=lambda sp: sp[0])
-    kept = cell.path.parent / "curves" / f"{cell.agent}-seed{cell.seed}" / f"step-{step}.json"
+    curves = cell.path.parent / "curves" / f"{cell.agent}-seed{cell.seed}"
+    ckpts = {int(p.name.split("-")[1]): p for p in run.steps()}
+    ckpts[int(lines[-1]["global_step"])] = run.final
+    # Evaluations already kept count as checkpoints: a committed copy of the grid
+    # (docs/results) has them but not the checkpoints they were played from.
+    for kept in curves.glob("step-*.json"):
+        ckpts.setdefault(int(kept.stem.split("-")[1]), kept)
+    step, path = min(((s, p) for s, p in ckpts.items() if s >= budget), key=lambda sp: sp[0])
+    kept = curves / f"step-{step}.json"
     if kept.is_file():
         return step, _returns(kept)
     elapsed = _elapsed_minutes(lines).get(step, float("nan"))
@@ -266,6 +271,8 @@ def main() -> None:
     parser.add_argument("--against", type=Path, default=None, metavar="BASE",
                         help="only compare: VLM-PPO of --out minus VLM-PPO of grid BASE (the "
                              "same cells with another setting), paired, at every budget")
+    parser.add_argument("--report", action="store_true", help="no training: the paired "
+                        "report of what --out holds (a committed copy in docs/results, say)")
     parser.add_argument("--plot", type=Path, nargs="+", help="draw these --out folders")
     parser.add_argument("--figure", type=Path, default=Path("learnability.png"))
     args = parser.parse_args()
@@ -305,6 +312,11 @@ def main() -> None:
         return
     every = math.gcd(*budgets)
     t0 = time.perf_counter()
+    if args.report:
+        for env in envs:
+            curve = measure(env, args.out, args.seeds, budgets, args.episodes, env_options)
+            report(curve)
+        return
     with contextlib.redirect_stdout(io.StringIO()):  # BabyAI's "Sampling rejected"
         done = run_grid(args.out, envs, agents, args.seeds, total_steps=args.total_steps,
                         episodes=args.episodes, model=args.model, env_options=env_options,
