@@ -229,8 +229,13 @@ def plot(outs: list[Path], figure: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    panels = [(_grid_panel, json.loads(p.read_text()))
-              for o in outs for p in sorted(o.glob("*/learnability.json"))]
+    panels = []
+    for o in outs:
+        for p in sorted(o.glob("*/learnability.json")):
+            curve = json.loads(p.read_text())
+            if len(outs) > 1:  # which grid (setting) a panel is from
+                curve["label"] = f"{curve['label']}\n{o.name}"
+            panels.append((_grid_panel, curve))
     panels += [(_macro_panel, json.loads(p.read_text()))
                for o in outs for p in sorted(o.glob("*/curve.json"))]
     if not panels:
