@@ -213,7 +213,7 @@ class OptimizerSettings(_Checked):
     adam_eps: float = 1e-5
     """Adam epsilon (CleanRL's 1e-5, not PyTorch's 1e-8)."""
     anneal_lr: bool = True
-    """Decay both learning rates linearly to 0 over the run."""
+    """Decay every group's learning rate (policy, value, head) linearly to 0 over the run."""
 
     def _check(self) -> None:
         self._at_least_one("update_epochs", "num_minibatches", "grad_accum")
