@@ -5,11 +5,14 @@ Plays the zero-shot policy of the bundled model (or ``--model``) for ``--envs`` 
 that finished inside the rollout only), and fits a ridge regression from each candidate
 value input (``VLMConfig.value_input``: ``last``, ``mean``, ``last+mean``) to the return.
 Fitted on the episodes of the first half of the envs, scored (R^2) on the other half, so
-no episode is on both sides. A feature that explains little of the return variance cannot
-give the value head, and so the advantages, much to work with. Also scored on the same
-held-out states: the predictions of the value head a run starts with (``r2_head``: the
-head shipped with the model, ``value_head.safetensors``, when it has one; else a random
-head, whose R^2 says nothing), as they are, no fit.
+no episode is on both sides (each feature also by an MLP, ``_mlp``: is the return there
+non-linearly). Beside them, a ridge fit of the description's word and word-pair counts
+(``r2_text``): how much of the return the state's text carries at all. A feature that
+explains little of the return variance cannot give the value head, and so the advantages,
+much to work with. Also scored on the same held-out states: the predictions of the value
+head a run starts with (``r2_head``: the head shipped with the model,
+``value_head.safetensors``, when it has one; else a random head, whose R^2 says nothing),
+as they are, no fit.
 
     python bench/critic.py --env fetch
     python bench/critic.py --env frozenlake --envs 8 --steps 128
@@ -69,6 +72,57 @@ def ridge_r2(x_tr: np.ndarray, y_tr: np.ndarray, x_te: np.ndarray, y_te: np.ndar
     return r2(b, y_te, *fit(a, y_tr, best))
 
 
+def text_features(texts: list[str], fit_on: np.ndarray) -> np.ndarray:
+    """Counts of each word and word pair of the descriptions (the vocabulary of the
+    ``fit_on`` ones): what a critic that reads the text could know, linearly."""
+    def grams(text: str) -> list[str]:
+        words = text.lower().replace(".", " ").replace(",", " ").split()
+        return words + [f"{a} {b}" for a, b in zip(words, words[1:], strict=False)]
+
+    vocab: dict[str, int] = {}
+    for i in np.nonzero(fit_on)[0]:
+        for g in grams(texts[i]):
+            vocab.setdefault(g, len(vocab))
+    x = np.zeros((len(texts), len(vocab)))
+    for i, text in enumerate(texts):
+        for g in grams(text):
+            if g in vocab:
+                x[i, vocab[g]] += 1.0
+    return x
+
+
+def mlp_r2(x_tr: np.ndarray, y_tr: np.ndarray, x_te: np.ndarray, y_te: np.ndarray,
+           seed: int = 0) -> float:
+    """Held-out R^2 of a small MLP (one hidden layer of 256, early-stopped on a quarter of
+    the training part): whether the features carry the return non-linearly."""
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    mu, sd = x_tr.mean(0), x_tr.std(0) + 1e-6
+    a = torch.tensor((x_tr - mu) / sd, dtype=torch.float32)
+    b = torch.tensor((x_te - mu) / sd, dtype=torch.float32)
+    ya, yb = torch.tensor(y_tr, dtype=torch.float32), torch.tensor(y_te, dtype=torch.float32)
+    cut = len(a) * 3 // 4
+    torch.manual_seed(seed)
+    net = torch.nn.Sequential(torch.nn.Linear(a.shape[1], 256), torch.nn.Tanh(),
+                              torch.nn.Linear(256, 1))
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3, weight_decay=1e-4)
+    best, best_state = float("inf"), None
+    for _ in range(200):
+        for idx in torch.randperm(cut, generator=g).split(64):
+            opt.zero_grad()
+            ((net(a[idx]).squeeze(-1) - ya[idx]) ** 2).mean().backward()
+            opt.step()
+        with torch.no_grad():
+            val = float(((net(a[cut:]).squeeze(-1) - ya[cut:]) ** 2).mean())
+        if val < best:
+            best, best_state = val, {k: v.clone() for k, v in net.state_dict().items()}
+    net.load_state_dict(best_state)
+    with torch.no_grad():
+        err = float(((net(b).squeeze(-1) - yb) ** 2).mean())
+    return 1.0 - err / max(float(yb.var(unbiased=False)), 1e-12)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="fetch")
@@ -118,8 +172,11 @@ def main() -> None:
             x = np.concatenate(feats).astype(np.float64)
             r2 = ridge_r2(x[train], y[train], x[~train], y[~train])
             out[f"r2_{name}"] = round(r2, 3)
+            nonlinear = mlp_r2(x[train], y[train], x[~train], y[~train], args.seed)
+            out[f"r2_{name}_mlp"] = round(nonlinear, 3)
             print(f"{args.env}: value input {name:9s} held-out R^2 {r2:+.3f} "
-                  f"({len(y)} states, {len(rollout.episodes)} episodes)", flush=True)
+                  f"(an MLP on it: {nonlinear:+.3f}; {len(y)} states, "
+                  f"{len(rollout.episodes)} episodes)", flush=True)
         agent.scorer.value_input = agent.cfg.value_input
         # The hidden state where the actions are predicted (the policy head's input).
         feats = []
@@ -132,6 +189,11 @@ def main() -> None:
         r2 = ridge_r2(x[train], y[train], x[~train], y[~train])
         out["r2_choice"] = round(r2, 3)
         print(f"{args.env}: the choice token's hidden state held-out R^2 {r2:+.3f}", flush=True)
+        words = text_features(list(obs["text"]), train)
+        r2 = ridge_r2(words[train], y[train], words[~train], y[~train])
+        out["r2_text"] = round(r2, 3)
+        print(f"{args.env}: the description's words and word pairs ({words.shape[1]}) "
+              f"held-out R^2 {r2:+.3f}", flush=True)
         held = np.nonzero(~train)[0]
         pred = []
         for i in range(0, len(held), 32):
