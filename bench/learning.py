@@ -146,6 +146,7 @@ def run_curve(env: str, seeds: list[int], budgets: list[int], args: argparse.Nam
     pooled: dict[int, tuple[list[float], list[float]]] = {b: ([], []) for b in budgets}
     minutes: dict[int, list[float]] = {b: [] for b in budgets}
     at_step: dict[int, list[int]] = {b: [] for b in budgets}
+    per_seed: dict[int, list[dict[str, Any]]] = {b: [] for b in budgets}
     for seed in seeds:
         overrides = {**ppo, "seed": seed, "total_steps": max(budgets),
                      "checkpoint_every": every, "final_eval_episodes": 0}
@@ -179,6 +180,10 @@ def run_curve(env: str, seeds: list[int], budgets: list[int], args: argparse.Nam
             pooled[b][1].extend(held.baseline.returns)
             minutes[b].append(elapsed.get(step, float("nan")) / 60)
             at_step[b].append(step)
+            per_seed[b].append({"seed": seed, "step": step, "cpu_minutes": minutes[b][-1],
+                                "mean_a": held.final.mean_return,
+                                "mean_b": held.baseline.mean_return,
+                                "mean_diff": held.diff.mean_diff, "t": held.diff.t})
             print(f"  {env} seed {seed} at {step} steps ({minutes[b][-1]:.1f} min): "
                   f"{held.final.mean_return:.3f} vs zero-shot {held.baseline.mean_return:.3f} "
                   f"({held.diff.mean_diff:+.3f}, t {held.diff.t:.2f})", flush=True)
@@ -187,7 +192,8 @@ def run_curve(env: str, seeds: list[int], budgets: list[int], args: argparse.Nam
     for b in budgets:
         d = paired_diff(*pooled[b])
         points.append({"budget": b, "steps": float(np.mean(at_step[b])),
-                       "cpu_minutes": float(np.mean(minutes[b])), **d.to_dict()})
+                       "cpu_minutes": float(np.mean(minutes[b])), **d.to_dict(),
+                       "per_seed": per_seed[b]})
     curve = {"env": env, "seeds": seeds, "episodes": args.episodes, "settings": args.set,
              "points": points}
     write_json_atomic(out / env / "curve.json", curve)
