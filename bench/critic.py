@@ -108,15 +108,16 @@ def mlp_r2(x_tr: np.ndarray, y_tr: np.ndarray, x_te: np.ndarray, y_te: np.ndarra
                               torch.nn.Linear(256, 1))
     opt = torch.optim.Adam(net.parameters(), lr=1e-3, weight_decay=1e-4)
     best, best_state = float("inf"), None
-    for _ in range(200):
-        for idx in torch.randperm(cut, generator=g).split(64):
-            opt.zero_grad()
-            ((net(a[idx]).squeeze(-1) - ya[idx]) ** 2).mean().backward()
-            opt.step()
-        with torch.no_grad():
-            val = float(((net(a[cut:]).squeeze(-1) - ya[cut:]) ** 2).mean())
-        if val < best:
-            best, best_state = val, {k: v.clone() for k, v in net.state_dict().items()}
+    with torch.enable_grad():  # the caller extracts features under no_grad
+        for _ in range(200):
+            for idx in torch.randperm(cut, generator=g).split(64):
+                opt.zero_grad()
+                ((net(a[idx]).squeeze(-1) - ya[idx]) ** 2).mean().backward()
+                opt.step()
+            with torch.no_grad():
+                val = float(((net(a[cut:]).squeeze(-1) - ya[cut:]) ** 2).mean())
+            if val < best:
+                best, best_state = val, {k: v.clone() for k, v in net.state_dict().items()}
     net.load_state_dict(best_state)
     with torch.no_grad():
         err = float(((net(b).squeeze(-1) - yb) ** 2).mean())

@@ -234,7 +234,7 @@ def plot(outs: list[Path], figure: Path) -> None:
         for p in sorted(o.glob("*/learnability.json")):
             curve = json.loads(p.read_text())
             if len(outs) > 1:  # which grid (setting) a panel is from
-                curve["label"] = f"{curve['label']}\n{o.name}"
+                curve["label"] = f"{curve['label']}\nfrom {o.as_posix()}"
             panels.append((_grid_panel, curve))
     panels += [(_macro_panel, json.loads(p.read_text()))
                for o in outs for p in sorted(o.glob("*/curve.json"))]
@@ -320,6 +320,8 @@ def main() -> None:
     if args.report:
         for env in envs:
             curve = measure(env, args.out, args.seeds, budgets, args.episodes, env_options)
+            curve["settings"] = args.set
+            write_json_atomic(Path(curve["folder"]) / "learnability.json", curve)
             report(curve)
         return
     with contextlib.redirect_stdout(io.StringIO()):  # BabyAI's "Sampling rejected"
