@@ -7,7 +7,8 @@ value input (``VLMConfig.value_input``: ``last``, ``mean``, ``last+mean``) to th
 Fitted on the episodes of the first half of the envs, scored (R^2) on the other half, so
 no episode is on both sides (each feature also by an MLP, ``_mlp``: is the return there
 non-linearly). Beside them, a ridge fit of the description's word and word-pair counts
-(``r2_text``): how much of the return the state's text carries at all. A feature that
+(``r2_text``), and of where the mission's object (or FrozenLake's goal) is
+(``r2_target``): how much of the return the state's text carries at all. A feature that
 explains little of the return variance cannot give the value head, and so the advantages,
 much to work with. Also scored on the same held-out states: the predictions of the value
 head a run starts with (``r2_head``: the head shipped with the model,
@@ -89,6 +90,32 @@ def text_features(texts: list[str], fit_on: np.ndarray) -> np.ndarray:
             if g in vocab:
                 x[i, vocab[g]] += 1.0
     return x
+
+
+COLORS = ("red", "green", "blue", "purple", "yellow", "grey")
+OBJECTS = ("ball", "box", "key", "door", "goal")
+DIRECTIONS = ("ahead", "behind", "left", "right", "north", "south", "east", "west")
+
+
+def target_features(texts: list[str]) -> np.ndarray:
+    """Where the thing the episode is about is, read from the description: the object the
+    mission names (MiniGrid; its nearest match) or the goal (FrozenLake): seen, steps away
+    and their square, its direction words. The state variables the return should depend
+    on most, so a fit on them is a rough ceiling for what a critic can explain."""
+    rows = []
+    for text in texts:
+        mission = next((ln for ln in text.splitlines() if ln.startswith("My mission")), "")
+        words = mission.lower().replace(".", " ").split()
+        color = next((w for w in words if w in COLORS), "")
+        kind = next((w for w in words if w in OBJECTS), "goal")
+        wanted = f"{color} {kind}".strip()
+        line = next((ln for ln in text.splitlines()
+                     if ln.startswith("- ") and (f"a {wanted}" in ln or f"the {wanted}" in ln)),
+                    "")
+        steps = next((float(w) for w in line.split() if w.isdigit()), 0.0)
+        rows.append([float(bool(line)), steps, steps * steps]
+                    + [float(d in line) for d in DIRECTIONS])
+    return np.asarray(rows, dtype=np.float64)
 
 
 def mlp_r2(x_tr: np.ndarray, y_tr: np.ndarray, x_te: np.ndarray, y_te: np.ndarray,
@@ -195,6 +222,14 @@ def main() -> None:
         out["r2_text"] = round(r2, 3)
         print(f"{args.env}: the description's words and word pairs ({words.shape[1]}) "
               f"held-out R^2 {r2:+.3f}", flush=True)
+        where = target_features(list(obs["text"]))
+        r2 = ridge_r2(where[train], y[train], where[~train], y[~train])
+        out["r2_target"] = round(r2, 3)
+        out["r2_target_mlp"] = round(
+            mlp_r2(where[train], y[train], where[~train], y[~train], args.seed), 3)
+        print(f"{args.env}: where the mission's object is (from the description) held-out "
+              f"R^2 {r2:+.3f} (an MLP: {out['r2_target_mlp']:+.3f}), a rough ceiling",
+              flush=True)
         held = np.nonzero(~train)[0]
         pred = []
         for i in range(0, len(held), 32):
