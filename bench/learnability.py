@@ -70,8 +70,8 @@ def budget_returns(cell: Any, budget: int, episodes: int, env_options: dict[str,
     ckpts[int(lines[-1]["global_step"])] = run.final
     # Evaluations already kept count as checkpoints: a committed copy of the grid
     # (docs/results) has them but not the checkpoints they were played from.
-    for kept in curves.glob("step-*.json"):
-        ckpts.setdefault(int(kept.stem.split("-")[1]), kept)
+    for played in curves.glob("step-*.json"):
+        ckpts.setdefault(int(played.stem.split("-")[1]), played)
     step, path = min(((s, p) for s, p in ckpts.items() if s >= budget), key=lambda sp: sp[0])
     kept = curves / f"step-{step}.json"
     if kept.is_file():
@@ -256,6 +256,46 @@ def plot(outs: list[Path], figure: Path) -> None:
     print(f"wrote {figure}")
 
 
+def train_cells(args: argparse.Namespace, envs: list[str], agents: list[str],
+                budgets: list[int], ppo_options: dict[str, Any], vlm_options: dict[str, Any],
+                env_options: dict[str, Any]) -> bool:
+    """Run what is missing of the grid (``--agents``' cells), a checkpoint every
+    ``gcd(budgets)`` steps; True when all four agents' cells are there for the paired
+    report, False (after printing the budget returns it has) when some are not."""
+    from vlmagent.grid import plan, run_grid
+
+    every = math.gcd(*budgets)
+    with contextlib.redirect_stdout(io.StringIO()):  # BabyAI's "Sampling rejected"
+        done = run_grid(args.out, envs, agents, args.seeds, total_steps=args.total_steps,
+                        episodes=args.episodes, model=args.model, env_options=env_options,
+                        ppo_overrides={**ppo_options, "checkpoint_every": every,
+                                       "final_eval_episodes": 0},
+                        vlm_options=vlm_options)
+    if done.interrupted is not None:
+        sys.exit(f"interrupted: {done.interrupted.message}")
+    busy = {(c.env, c.agent, c.seed) for c in done.busy}
+    for env, agent, seed in sorted(busy):
+        print(f"{env} {agent} seed {seed}: being trained by another process, left to it")
+    if set(agents) != set(LABELS) or busy:
+        cells = []
+        for cell in plan(args.out, envs, [a for a in agents if a in TRAINED], args.seeds):
+            if (cell.env, cell.agent, cell.seed) in busy:
+                continue
+            for budget in budgets:
+                step, returns = budget_returns(cell, budget, args.episodes, env_options)
+                print(f"{cell.env} {cell.agent} seed {cell.seed} at {step} steps: "
+                      f"{np.mean(returns):.3f}", flush=True)
+                cells.append({"env": cell.env, "agent": cell.agent, "seed": cell.seed,
+                              "budget": budget, "global_step": step,
+                              "mean_return": float(np.mean(returns))})
+        print(f"ran {', '.join(agents)} only: run again without --agents for the paired report"
+              if not busy else "run again when the other process is done for the paired report")
+        print(json.dumps({"agents": agents, "cells": cells,
+                          "busy": [list(b) for b in sorted(busy)]}))
+        return False
+    return True
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", action="append", help="env (repeatable)")
@@ -290,7 +330,6 @@ def main() -> None:
     from vlmagent.agents.config import VLMConfig
     from vlmagent.errors import VlmAgentError
     from vlmagent.fileio import write_json_atomic
-    from vlmagent.grid import run_grid
     from vlmagent.ppo.config import PPOConfig
     from vlmagent.settings import assignments
 
@@ -315,44 +354,9 @@ def main() -> None:
             write_json_atomic(Path(cmp["folder"]) / f"against-{args.against.name}.json", cmp)
             report_against(cmp)
         return
-    every = math.gcd(*budgets)
     t0 = time.perf_counter()
-    if args.report:
-        for env in envs:
-            curve = measure(env, args.out, args.seeds, budgets, args.episodes, env_options)
-            curve["settings"] = args.set
-            write_json_atomic(Path(curve["folder"]) / "learnability.json", curve)
-            report(curve)
-        return
-    with contextlib.redirect_stdout(io.StringIO()):  # BabyAI's "Sampling rejected"
-        done = run_grid(args.out, envs, agents, args.seeds, total_steps=args.total_steps,
-                        episodes=args.episodes, model=args.model, env_options=env_options,
-                        ppo_overrides={**ppo_options, "checkpoint_every": every,
-                                       "final_eval_episodes": 0},
-                        vlm_options=vlm_options)
-    if done.interrupted is not None:
-        sys.exit(f"interrupted: {done.interrupted.message}")
-    busy = {(c.env, c.agent, c.seed) for c in done.busy}
-    for env, agent, seed in sorted(busy):
-        print(f"{env} {agent} seed {seed}: being trained by another process, left to it")
-    if set(agents) != set(LABELS) or busy:
-        from vlmagent.grid import plan
-
-        cells = []
-        for cell in plan(args.out, envs, [a for a in agents if a in TRAINED], args.seeds):
-            if (cell.env, cell.agent, cell.seed) in busy:
-                continue
-            for budget in budgets:
-                step, returns = budget_returns(cell, budget, args.episodes, env_options)
-                print(f"{cell.env} {cell.agent} seed {cell.seed} at {step} steps: "
-                      f"{np.mean(returns):.3f}", flush=True)
-                cells.append({"env": cell.env, "agent": cell.agent, "seed": cell.seed,
-                              "budget": budget, "global_step": step,
-                              "mean_return": float(np.mean(returns))})
-        print(f"ran {', '.join(agents)} only: run again without --agents for the paired report"
-              if not busy else "run again when the other process is done for the paired report")
-        print(json.dumps({"agents": agents, "cells": cells,
-                          "busy": [list(b) for b in sorted(busy)]}))
+    if not args.report and not train_cells(args, envs, agents, budgets, ppo_options,
+                                           vlm_options, env_options):
         return
     rows = []
     for env in envs:
