@@ -79,9 +79,11 @@ def revisits(ep: Any) -> float:
     return 1.0 - len(seen) / len(ep.steps)
 
 
-def play(agent: Any, env_name: str, episodes: int, seed: int) -> list[Any]:
+def play(agent: Any, env_name: str, episodes: int, seed: int,
+         label: Any = None) -> list[Any]:
     """The evaluation episodes of ``vlmagent.evaluate`` (same seeds and sampler), with each
-    step's observation, action probabilities and oracle labels."""
+    step's observation, action probabilities and oracle labels (``label(env)``, default
+    :func:`_labels`)."""
     import torch
 
     from vlmagent.envs import make_env
@@ -100,7 +102,7 @@ def play(agent: Any, env_name: str, episodes: int, seed: int) -> list[Any]:
             actions.append(int(torch.multinomial(probs[row], 1, generator=rng)))
         return actions, [probs[row].double().numpy() for row in range(len(running))]
 
-    return play_episodes(envs, seeds, decide, label=_labels)
+    return play_episodes(envs, seeds, decide, label=label or _labels)
 
 
 def measure(env_name: str, played: list[Any], states_probs: np.ndarray | None = None

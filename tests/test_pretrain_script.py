@@ -18,11 +18,14 @@ def test_pretrain_quick_writes_a_loadable_model(tmp_path) -> None:
     out = tmp_path / "model"
     res = subprocess.run(
         [sys.executable, str(ROOT / "scripts" / "pretrain_tiny.py"), "--out", str(out), "--quick",
-         "--threads", "1"],
+         "--threads", "1", "--corpus", '{"text_prob": 1.0, "task_weights": {"spatial": 1.0}}'],
         capture_output=True, text=True, timeout=300,
     )
     assert res.returncode == 0, res.stderr[-2000:]
     summary = json.loads((out / "pretrain.json").read_text())
+    # --corpus reached the corpus, and pretrain.json records it.
+    assert summary["corpus"]["text_prob"] == 1.0
+    assert summary["corpus"]["task_weights"] == {"spatial": 1.0}
     losses = [h["loss"] for h in summary["history"]]
     assert len(losses) == 2 and all(np.isfinite(losses))
     assert summary["config"]["steps"] == 4
@@ -35,6 +38,16 @@ def test_pretrain_quick_writes_a_loadable_model(tmp_path) -> None:
     obs, _ = make_env("fetch").reset(seed=0)
     probs = agent.action_probs({"image": obs["image"][None], "text": [obs["text"]]})
     assert probs.shape == (1, 5) and abs(float(probs.sum()) - 1) < 1e-5
+
+
+@pytest.mark.parametrize("bad,said", [('{"bogus": 1}', "unknown fields ['bogus']"),
+                                       ("[1", "not JSON"), ("[1]", "a JSON object")])
+def test_a_bad_corpus_option_is_one_line(tmp_path, bad, said) -> None:
+    res = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "pretrain_tiny.py"), "--out",
+         str(tmp_path / "m"), "--corpus", bad], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 1 and said in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "m").exists()
 
 
 @pytest.mark.slow
