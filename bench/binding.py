@@ -11,6 +11,9 @@ which of the things the agent sees is the one its mission names.
   object: how far a policy that follows its mission moves), and, on Fetch states facing
   an object, P(pick up) when the object ahead is the one asked for against when it is
   not.
+- ``corpus pickup`` (the same policy on held-out corpus pickup scenes, seed
+  ``--corpus-seed``): P(pick up) by what is 1 step ahead: the asked-for object, one that
+  shares only its color or its type, neither, a wall, nothing.
 - ``lookup`` (``--model DIR``'s language model, on held-out corpus scenes, seed
   ``--corpus-seed``, never a benchmark): "Where is the red key?" after the description;
   every place the description lists is a candidate answer (``The red key is 3 steps to
@@ -183,6 +186,47 @@ def lookup(model: str, samples: int, corpus_seed: int) -> dict[str, Any]:
             "chance": float(np.mean(chance))}
 
 
+def corpus_pickup(agent: Any, samples: int, corpus_seed: int) -> dict[str, Any]:
+    """On held-out corpus pickup scenes (``BabyAI-PickupDist``/``PickupLoc``, the agent
+    often put in front of an object): the policy's P(pick up) by what is 1 step ahead (the
+    asked-for object; one sharing its color or type; neither; a wall; nothing)."""
+    import torch
+
+    from vlmagent.pretrain.corpus import CorpusConfig, iter_corpus
+
+    cfg = CorpusConfig(source_weights={"BabyAI-PickupDist-v0": 1.0, "BabyAI-PickupLoc-v0": 1.0},
+                       task_weights={"action": 1.0}, facing_prob=0.6, facing_target_prob=0.2)
+    rows = []
+    for s in iter_corpus(samples, corpus_seed, image_size=224, config=cfg):
+        m = re.search(r"^- an? (\w+) (\w+) 1 step ahead of me$", s.description, re.M)
+        if m is None or m.group(2) == "wall":
+            rows.append((s, "a wall" if m else "nothing"))
+            continue
+        mission = _MISSION.search(s.description)
+        said = mission.group(0) if mission else ""
+        kind = ("the asked-for object" if "pick up" in s.best_actions
+                else "its color" if m.group(1) in said
+                else "its type" if m.group(2) in said else "neither")
+        rows.append((s, kind))
+    pick = list(agent.action_names).index("pick up")
+    p = []
+    for k in range(0, len(rows), 32):
+        chunk = [s for s, _ in rows[k:k + 32]]
+        with torch.no_grad():
+            p += agent.action_probs({"image": np.stack([s.image for s in chunk]),
+                                     "text": [s.description for s in chunk]})[:, pick].tolist()
+    out: dict[str, Any] = {}
+    for kind in ("the asked-for object", "its color", "its type", "neither", "a wall",
+                 "nothing"):
+        got = [q for q, (_, k) in zip(p, rows, strict=True) if k == kind]
+        out[kind] = {"states": len(got), "p_pickup": float(np.mean(got)) if got else None}
+    return out
+
+
+def _num(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:.3f}"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--env", action="append", choices=ENVS)
@@ -190,6 +234,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0, help="evaluation seed")
     ap.add_argument("--model", default="tiny")
     ap.add_argument("--lookups", type=int, default=300, help="lookup questions (0: skip)")
+    ap.add_argument("--pickups", type=int, default=600,
+                    help="held-out corpus pickup scenes (0: skip)")
     ap.add_argument("--corpus-seed", type=int, default=424242)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     args = ap.parse_args()
@@ -205,22 +251,30 @@ def main() -> None:
         agent = make_agent("vlm", env=env_name, model=args.model)
         row = mission_swap(agent, env_name, args.episodes, args.seed)
         line = (f"{env_name}: mission swap on {row['swapped_states']} of {row['states']} "
-                f"states, mean TV {row['mean_tv']:.4f} (max {row['max_tv']:.4f}; the "
-                f"oracle's {row['oracle_mean_tv']:.3f})")
-        if row.get("p_pickup_facing_wrong") is not None:
+                f"states, mean TV {_num(row['mean_tv'])} (max {_num(row['max_tv'])}; the "
+                f"oracle's {_num(row['oracle_mean_tv'])})")
+        if "p_pickup_facing_wrong" in row:
             line += (f"; P(pick up) facing the asked-for object "
-                     f"{row['p_pickup_facing_target']:.3f} ({row['facing_target_states']}), "
-                     f"a wrong one {row['p_pickup_facing_wrong']:.3f} "
+                     f"{_num(row['p_pickup_facing_target'])} ({row['facing_target_states']}), "
+                     f"a wrong one {_num(row['p_pickup_facing_wrong'])} "
                      f"({row['facing_wrong_states']})")
         print(line, flush=True)
         rows.append(row)
+    ahead = None
+    if args.pickups:
+        agent = make_agent("vlm", env="fetch", model=args.model)
+        ahead = corpus_pickup(agent, args.pickups, args.corpus_seed)
+        print("held-out corpus pickup scenes, P(pick up) by what is ahead: " + ", ".join(
+            f"{k} {_num(v['p_pickup'])} ({v['states']})" for k, v in ahead.items()
+            if v["states"]))
     found = None
     if args.lookups:
         found = lookup(args.model, args.lookups, args.corpus_seed)
         print(f"lookup on held-out corpus scenes: {found['accuracy']:.3f} right "
               f"(chance {found['chance']:.3f}, {found['questions']} questions)")
     print(json.dumps({"machine": f"{platform.machine()} {os.cpu_count()} cores",
-                      "threads": torch.get_num_threads(), "envs": rows, "lookup": found}))
+                      "threads": torch.get_num_threads(), "envs": rows, "corpus_pickup": ahead,
+                      "lookup": found}))
 
 
 if __name__ == "__main__":
