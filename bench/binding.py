@@ -142,8 +142,10 @@ def _facing_object(text: str) -> bool:
     return re.search(r"^- an? \w+ (key|ball|box) 1 step ahead of me$", text, re.M) is not None
 
 
-def lookup(model: str, samples: int, corpus_seed: int) -> dict[str, Any]:
-    """The lookup probe (see the module doc) on ``samples`` held-out corpus scenes."""
+def lookup(model: str, samples: int, corpus_seed: int, sources: list[str] | None = None
+           ) -> dict[str, Any]:
+    """The lookup probe (see the module doc) on ``samples`` held-out corpus scenes (of
+    ``sources``, default: the corpus's MiniGrid sources)."""
     import torch
 
     from vlmagent.models.families import get_family
@@ -163,8 +165,9 @@ def lookup(model: str, samples: int, corpus_seed: int) -> dict[str, Any]:
                           mode="prefix", action_norm="sum")
     size = int(lm.config.vision_config.image_size)
     cfg = CorpusConfig(task_weights={"spatial": 1.0}, text_prob=1.0)  # MiniGrid scenes:
-    cfg.source_weights = {k: v for k, v in cfg.source_weights.items()
-                          if not k.startswith("frozenlake")}
+    cfg.source_weights = ({k: 1.0 for k in sources} if sources else
+                          {k: v for k, v in cfg.source_weights.items()
+                           if not k.startswith("frozenlake")})
     hits, chance, n = [], [], 0
     for s in iter_corpus(samples * 4, corpus_seed, image_size=size, config=cfg):
         q = re.search(r"\nWhere is (the .+)\?$", s.prompt)
@@ -182,8 +185,8 @@ def lookup(model: str, samples: int, corpus_seed: int) -> dict[str, Any]:
         n += 1
         if n == samples:
             break
-    return {"model": str(model), "questions": n, "accuracy": float(np.mean(hits)),
-            "chance": float(np.mean(chance))}
+    return {"model": str(model), "sources": sorted(cfg.source_weights), "questions": n,
+            "accuracy": float(np.mean(hits)), "chance": float(np.mean(chance))}
 
 
 def corpus_pickup(agent: Any, samples: int, corpus_seed: int) -> dict[str, Any]:
@@ -237,6 +240,9 @@ def main() -> None:
     ap.add_argument("--pickups", type=int, default=600,
                     help="held-out corpus pickup scenes (0: skip)")
     ap.add_argument("--corpus-seed", type=int, default=424242)
+    ap.add_argument("--lookup-source", action="append", default=None, metavar="ID",
+                    help="lookups on these corpus sources only (repeatable; default: the "
+                         "corpus's MiniGrid sources)")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     args = ap.parse_args()
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -253,7 +259,7 @@ def main() -> None:
         line = (f"{env_name}: mission swap on {row['swapped_states']} of {row['states']} "
                 f"states, mean TV {_num(row['mean_tv'])} (max {_num(row['max_tv'])}; the "
                 f"oracle's {_num(row['oracle_mean_tv'])})")
-        if "p_pickup_facing_wrong" in row:
+        if row.get("facing_target_states") or row.get("facing_wrong_states"):
             line += (f"; P(pick up) facing the asked-for object "
                      f"{_num(row['p_pickup_facing_target'])} ({row['facing_target_states']}), "
                      f"a wrong one {_num(row['p_pickup_facing_wrong'])} "
@@ -269,7 +275,7 @@ def main() -> None:
             if v["states"]))
     found = None
     if args.lookups:
-        found = lookup(args.model, args.lookups, args.corpus_seed)
+        found = lookup(args.model, args.lookups, args.corpus_seed, args.lookup_source)
         print(f"lookup on held-out corpus scenes: {found['accuracy']:.3f} right "
               f"(chance {found['chance']:.3f}, {found['questions']} questions)")
     print(json.dumps({"machine": f"{platform.machine()} {os.cpu_count()} cores",
