@@ -13,7 +13,7 @@ which of the things the agent sees is the one its mission names.
   not.
 - ``corpus pickup`` (the same policy on held-out corpus pickup scenes, seed
   ``--corpus-seed``): P(pick up) by what is 1 step ahead: the asked-for object, one that
-  shares only its color or its type, neither, a wall, nothing.
+  shares only its color or its type, neither, a wall, something else (a door), nothing.
 - ``lookup`` (``--model DIR``'s language model, on held-out corpus scenes, seed
   ``--corpus-seed``, never a benchmark): "Where is the red key?" after the description;
   every place the description lists is a candidate answer (``The red key is 3 steps to
@@ -24,6 +24,7 @@ which of the things the agent sees is the one its mission names.
 
     python bench/binding.py --env fetch --env gotoredballgrey --episodes 100
     python bench/binding.py --model /tmp/old/vlmagent/assets/vlmagent-tiny
+    python bench/binding.py --model DIR --episodes 0 --pickups 0   # the lookups only
 
 The last line is one JSON object.
 """
@@ -122,7 +123,7 @@ def mission_swap(agent: Any, env_name: str, episodes: int, seed: int) -> dict[st
                            "swaps": len(pairs),
                            "mean_tv": float(np.mean(tv)) if tv else None,
                            "max_tv": float(np.max(tv)) if tv else None,
-                           "oracle_mean_tv": float(np.mean(oracle_tv)) if tv else None}
+                           "oracle_mean_tv": float(np.mean(oracle_tv)) if oracle_tv else None}
     names = list(agent.action_names)
     if "pick up" in names:
         pick = names.index("pick up")
@@ -138,8 +139,16 @@ def mission_swap(agent: Any, env_name: str, episodes: int, seed: int) -> dict[st
     return out
 
 
+def _ahead(text: str) -> str | None:
+    """What the description lists 1 step ahead (``a red key``, ``a grey wall``), if any."""
+    from vlmagent.pretrain.scene_text import seen_things
+
+    return next((t for t, w in seen_things(text) if w == "1 step ahead of me"), None)
+
+
 def _facing_object(text: str) -> bool:
-    return re.search(r"^- an? \w+ (key|ball|box) 1 step ahead of me$", text, re.M) is not None
+    thing = _ahead(text)
+    return thing is not None and thing.split()[-1] in ("key", "ball", "box")
 
 
 def lookup(model: str, samples: int, corpus_seed: int, sources: list[str] | None = None
@@ -201,15 +210,17 @@ def corpus_pickup(agent: Any, samples: int, corpus_seed: int) -> dict[str, Any]:
                        task_weights={"action": 1.0}, facing_prob=0.6, facing_target_prob=0.2)
     rows = []
     for s in iter_corpus(samples, corpus_seed, image_size=224, config=cfg):
-        m = re.search(r"^- an? (\w+) (\w+) 1 step ahead of me$", s.description, re.M)
-        if m is None or m.group(2) == "wall":
-            rows.append((s, "a wall" if m else "nothing"))
+        thing = _ahead(s.description)
+        if thing is None or not _facing_object(s.description):
+            rows.append((s, "nothing" if thing is None else "a wall"
+                         if thing.endswith(" wall") else "something else"))
             continue
+        color, kind_word = thing.split()[-2:]
         mission = _MISSION.search(s.description)
-        said = mission.group(0) if mission else ""
+        said = set(re.findall(r"\w+", mission.group(0))) if mission else set()
         kind = ("the asked-for object" if "pick up" in s.best_actions
-                else "its color" if m.group(1) in said
-                else "its type" if m.group(2) in said else "neither")
+                else "its color" if color in said
+                else "its type" if kind_word in said else "neither")
         rows.append((s, kind))
     pick = list(agent.action_names).index("pick up")
     p = []
@@ -220,7 +231,7 @@ def corpus_pickup(agent: Any, samples: int, corpus_seed: int) -> dict[str, Any]:
                                      "text": [s.description for s in chunk]})[:, pick].tolist()
     out: dict[str, Any] = {}
     for kind in ("the asked-for object", "its color", "its type", "neither", "a wall",
-                 "nothing"):
+                 "something else", "nothing"):
         got = [q for q, (_, k) in zip(p, rows, strict=True) if k == kind]
         out[kind] = {"states": len(got), "p_pickup": float(np.mean(got)) if got else None}
     return out
