@@ -125,3 +125,35 @@ def test_a_second_stage_continues_from_a_model_dir(tmp_path) -> None:
     with pytest.raises(VlmAgentError, match="not a model directory"):
         pretrain(PretrainConfig(samples=64, steps=1, batch_size=8, init=str(tmp_path)),
                  tmp_path / "c", log=lambda s: None)
+
+
+def test_closed_gates_start_as_the_text_model_alone() -> None:
+    """gate_init "zeros": at initialisation the image changes nothing (the gated
+    cross-attention adds 0); "ones" passes it through. cross_layer_interval thins the
+    cross-attention blocks."""
+    import torch
+
+    from vlmagent.errors import VlmAgentError
+    from vlmagent.pretrain.train import PretrainConfig, build_processor_and_model
+
+    texts = ["User: I see a red ball.<end_of_utterance>\nAssistant: move left"] * 20
+    logits = {}
+    for gate in ("zeros", "ones"):
+        cfg = PretrainConfig(hidden=64, layers=2, heads=4, intermediate=128, vocab_size=300,
+                             gate_init=gate, cross_layer_interval=2)
+        processor, model = build_processor_and_model(cfg, texts)
+        assert len(model.model.gated_cross_attn_layers) == 1
+        enc = processor.tokenizer(["<image> I see a red ball."], return_tensors="pt")
+        outs = []
+        for value in (0.0, 1.0):
+            pixels = torch.full((1, 1, 3, 32, 32), value)
+            with torch.no_grad():
+                outs.append(model(input_ids=enc.input_ids, attention_mask=enc.attention_mask,
+                                  pixel_values=pixels,
+                                  image_attention_mask=torch.ones(1, enc.input_ids.shape[1], 1,
+                                                                  dtype=torch.long)).logits)
+        logits[gate] = outs
+    assert torch.equal(logits["zeros"][0], logits["zeros"][1])
+    assert not torch.allclose(logits["ones"][0], logits["ones"][1])
+    with pytest.raises(VlmAgentError, match="gate_init"):
+        build_processor_and_model(PretrainConfig(gate_init="half"), texts)

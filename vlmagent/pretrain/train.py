@@ -74,6 +74,11 @@ class PretrainConfig:
     """Side of the model's input image (the processor shrinks env frames to this)."""
     patch_size: int = 8
     """Vision transformer patch size."""
+    gate_init: str = "ones"
+    """How the gated cross-attention's gates start (Idefics ``alpha_initializer``):
+    ``ones`` open, ``zeros`` closed (the text model alone at first)."""
+    cross_layer_interval: int = 1
+    """A cross-attention block before every n-th decoder layer."""
     render_size: int = 224
     """Side at which corpus scenes are rendered (the envs' default observation size)."""
     log_every: int = 50
@@ -100,6 +105,11 @@ def build_processor_and_model(cfg: PretrainConfig, tokenizer_texts: list[str]) -
 
     from vlmagent.testing.tiny import TinySize, build_idefics, build_tokenizer, image_specials
 
+    if cfg.gate_init not in ("ones", "zeros"):
+        raise VlmAgentError(f"gate_init {cfg.gate_init!r}: choose ones or zeros")
+    if not 1 <= cfg.cross_layer_interval <= cfg.layers:
+        raise VlmAgentError(f"cross_layer_interval {cfg.cross_layer_interval}: "
+                            f"between 1 and layers ({cfg.layers})")
     size = TinySize(hidden=cfg.hidden, layers=cfg.layers, heads=cfg.heads,
                     intermediate=cfg.intermediate, vocab_size=cfg.vocab_size)
     tok = build_tokenizer(cfg.vocab_size, image_specials("idefics"), seed=cfg.seed,
@@ -107,7 +117,8 @@ def build_processor_and_model(cfg: PretrainConfig, tokenizer_texts: list[str]) -
                           min_frequency=cfg.tokenizer_min_frequency)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed)
-        model, processor = build_idefics(size, tok, cfg.image_size, cfg.patch_size)
+        model, processor = build_idefics(size, tok, cfg.image_size, cfg.patch_size,
+                                         cfg.gate_init, cfg.cross_layer_interval)
     return processor, model
 
 

@@ -395,11 +395,15 @@ def build_tiny_model(
     return out
 
 
-def build_idefics(size: TinySize, tok, image_size: int = 32, patch_size: int = 8):
+def build_idefics(size: TinySize, tok, image_size: int = 32, patch_size: int = 8,
+                  gate_init: str = "ones", cross_layer_interval: int = 1):
     """A random-weight Idefics v1 model of ``size`` and its processor around ``tok``.
 
-    ``alpha_initializer="ones"`` so the gated cross-attention passes the image through
-    from the start (the library default "zeros" would make it a no-op).
+    ``gate_init`` is the gated cross-attention's ``alpha_initializer``: ``"ones"`` (the
+    default here) passes the image through from the start; ``"zeros"`` (the library's and
+    Idefics-9B's) starts with the gate closed, the text model alone, and opens it as far as
+    the image helps. ``cross_layer_interval``: a cross-attention block before every n-th
+    decoder layer (Idefics-9B: 4).
     """
     from transformers import IdeficsConfig, IdeficsForVisionText2Text, IdeficsProcessor
     from transformers.models.idefics.image_processing_pil_idefics import (
@@ -413,7 +417,8 @@ def build_idefics(size: TinySize, tok, image_size: int = 32, patch_size: int = 8
         intermediate_size=size.intermediate,
         num_hidden_layers=size.layers,
         num_attention_heads=size.heads,
-        alpha_initializer="ones",
+        alpha_initializer=gate_init,
+        cross_layer_interval=cross_layer_interval,
         freeze_text_layers=False,
         freeze_vision_layers=False,
         pad_token_id=tok.pad_token_id,
