@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import re
 import sys
@@ -150,6 +149,7 @@ def main() -> None:
     from transformers import AutoTokenizer, LlamaConfig, LlamaForCausalLM
 
     from vlmagent.models.loading import resolve_model_path
+    from vlmagent.pretrain.train import warmup_cosine
 
     torch.set_num_threads(args.threads)
     tok = AutoTokenizer.from_pretrained(resolve_model_path(args.tokenizer), local_files_only=True)
@@ -208,17 +208,11 @@ def main() -> None:
     chance = ({} if args.task == "pickup" else
               {"chance": float(np.mean([1 / len(p) for _, p in probes]))})
 
-    def lr_at(step: int) -> float:
-        if step < args.warmup:
-            return args.lr * (step + 1) / args.warmup
-        frac = (step - args.warmup) / max(1, args.steps - args.warmup)
-        return args.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * frac)))
-
     rng = np.random.default_rng(args.seed)
     history, window, t1 = [], [], time.perf_counter()
     for step in range(args.steps):
         for g in opt.param_groups:
-            g["lr"] = lr_at(step)
+            g["lr"] = warmup_cosine(step, args.lr, args.warmup, args.steps)
         total, count = scored([train[i] for i in rng.integers(0, len(train), args.batch_size)])
         loss = (-total / count).mean()
         opt.zero_grad(set_to_none=True)

@@ -94,6 +94,15 @@ class PretrainConfig:
     then ignored) instead of training a tokenizer and a model from scratch."""
 
 
+def warmup_cosine(step: int, lr: float, warmup: int, steps: int) -> float:
+    """Pretraining's learning rate at ``step``: linear warm-up to ``lr`` over ``warmup``
+    steps, then cosine decay to 10% of it at ``steps``."""
+    if step < warmup:
+        return lr * (step + 1) / warmup
+    frac = (step - warmup) / max(1, steps - warmup)
+    return lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * frac)))
+
+
 def _chat_texts(samples: Iterable[Any]) -> list[str]:
     # What the tokenizer will see: the Idefics v1 turn format around prompt and answer.
     return [f"User: {s.prompt}<end_of_utterance>\nAssistant: {s.answer}" for s in samples]
@@ -278,10 +287,7 @@ def pretrain(
     )
 
     def lr_at(step: int) -> float:
-        if step < cfg.warmup:
-            return cfg.lr * (step + 1) / cfg.warmup
-        frac = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
-        return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * frac)))
+        return warmup_cosine(step, cfg.lr, cfg.warmup, cfg.steps)
 
     rng = np.random.default_rng(cfg.seed)
     model.train()
