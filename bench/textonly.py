@@ -21,6 +21,11 @@ steps:
 
     python bench/textonly.py --task pickup --steps 4000
     python bench/textonly.py --task lookup --steps 6000 --format line
+    python bench/textonly.py --task share --samples 1500 --seed 7 [--corpus JSON]
+
+``--task share`` trains nothing: it prints how often a corpus mix (the default, or
+``--corpus``) poses the pickup decision, the share of its samples that are an ``action``
+sample of a pickup scene facing an object.
 
 Prints one line per probe and writes the history with ``--out``.
 """
@@ -37,8 +42,11 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+from binding import _facing_object  # noqa: E402  (bench/ is on sys.path as a script)
 
 ACTIONS = ("move forward", "pick up", "move left", "move right", "move back")
 PICKUP_SOURCES = {"BabyAI-PickupDist-v0": 1.0, "BabyAI-PickupLoc-v0": 1.0}
@@ -63,7 +71,7 @@ class Encoder:
 def pickup_data(enc: Encoder, n: int, seed: int, facing: float, facing_target: float):
     """(train pairs, held-out probes): probes are (kind, five action pairs)."""
     from vlmagent.pretrain.corpus import CorpusConfig, iter_corpus
-    from vlmagent.pretrain.scene_text import parse_action_answer, seen_things
+    from vlmagent.pretrain.scene_text import parse_action_answer
     from vlmagent.prompts import DEFAULT_ACTION_TEMPLATE
 
     lead = " " + DEFAULT_ACTION_TEMPLATE.split("{}")[0].rstrip()
@@ -75,8 +83,7 @@ def pickup_data(enc: Encoder, n: int, seed: int, facing: float, facing_target: f
                              facing_prob=0.6, facing_target_prob=0.3)
     probes = []
     for s in iter_corpus(3000, HELD_OUT_SEED, image_size=32, config=probe_cfg):
-        ahead = [t for t, w in seen_things(s.description) if w == "1 step ahead of me"]
-        if not ahead or " wall" in ahead[0] or " door" in ahead[0]:
+        if not _facing_object(s.description):
             continue
         kind = "target" if "pick up" in s.best_actions else "wrong"
         probes.append((kind, [enc.pair(s.prompt, lead, " " + a) for a in ACTIONS]))
@@ -118,9 +125,27 @@ def lookup_data(enc: Encoder, n: int, seed: int, fmt: str):
     return train, probes
 
 
+def decision_share(overrides: dict, samples: int, seed: int) -> dict[str, float]:
+    """How often a corpus mix poses Fetch's decision: the share of its samples that are an
+    ``action`` sample of a pickup scene with an object 1 step ahead (and, of those, the
+    share where the object is the asked-for one)."""
+    from vlmagent.pretrain.corpus import CorpusConfig, iter_corpus
+
+    decisions = targets = 0
+    for s in iter_corpus(samples, seed, image_size=32, config=CorpusConfig(**overrides)):
+        if s.task == "action" and s.source in PICKUP_SOURCES and _facing_object(s.description):
+            decisions += 1
+            targets += "pick up" in s.best_actions
+    return {"samples": samples, "decision_share": decisions / samples,
+            "asked_for_share": targets / max(decisions, 1)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--task", choices=("pickup", "lookup"), required=True)
+    ap.add_argument("--task", choices=("pickup", "lookup", "share"), required=True,
+                    help="share: no training, how often the --corpus mix poses the decision")
+    ap.add_argument("--corpus", default="{}", metavar="JSON",
+                    help="share: CorpusConfig fields to change (as scripts/pretrain_tiny.py)")
     ap.add_argument("--format", choices=("is", "line"), default="is",
                     help="lookup answers: the corpus's 'The red key is ...' or the list's line")
     ap.add_argument("--steps", type=int, default=4000)
@@ -141,6 +166,12 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", type=Path, default=None, help="JSON of the probe history")
     args = ap.parse_args()
+    if args.task == "share":
+        sys.path.insert(0, str(ROOT / "scripts"))
+        from pretrain_tiny import corpus_overrides
+
+        print(json.dumps(decision_share(corpus_overrides(args.corpus), args.samples, args.seed)))
+        return
     if args.steps < 1 or args.samples < args.batch_size or args.eval_every < 1:
         raise SystemExit("textonly: need --steps >= 1, --samples >= --batch-size, "
                          "--eval-every >= 1")

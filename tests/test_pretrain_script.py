@@ -155,5 +155,10 @@ def test_closed_gates_start_as_the_text_model_alone() -> None:
         logits[gate] = outs
     assert torch.equal(logits["zeros"][0], logits["zeros"][1])
     assert not torch.allclose(logits["ones"][0], logits["ones"][1])
+    _, every = build_processor_and_model(
+        PretrainConfig(hidden=64, layers=2, heads=4, intermediate=128, vocab_size=300), texts)
+    assert len(every.model.gated_cross_attn_layers) == 2  # the default: before every layer
     with pytest.raises(VlmAgentError, match="gate_init"):
         build_processor_and_model(PretrainConfig(gate_init="half"), texts)
+    with pytest.raises(VlmAgentError, match="cross_layer_interval"):
+        build_processor_and_model(PretrainConfig(layers=2, cross_layer_interval=3), texts)

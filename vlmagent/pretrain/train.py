@@ -76,9 +76,10 @@ class PretrainConfig:
     """Vision transformer patch size."""
     gate_init: str = "ones"
     """How the gated cross-attention's gates start (Idefics ``alpha_initializer``):
-    ``ones`` open, ``zeros`` closed (the text model alone at first)."""
+    ``ones`` open, ``zeros`` closed (the text model alone at first). From scratch only
+    (an ``init`` model keeps its own)."""
     cross_layer_interval: int = 1
-    """A cross-attention block before every n-th decoder layer."""
+    """A cross-attention block before every n-th decoder layer (from scratch only)."""
     render_size: int = 224
     """Side at which corpus scenes are rendered (the envs' default observation size)."""
     log_every: int = 50

@@ -1,9 +1,12 @@
 #!/bin/bash
-cd /work/main
-while [ ! -f runs/p30/v5/pretrain.json ]; do sleep 15; done
+# The candidate model's checks (docs/experiments.md), each writing the file beside this one.
+# Run from the repository root: bash docs/results/candidate-v5/eval_v5.sh
+set -e
+M=docs/results/candidate-v5/model
+D=docs/results/candidate-v5
 export OMP_NUM_THREADS=1
-(.venv/bin/python -W ignore bench/binding.py --model runs/p30/v5 --env fetch --episodes 0 --lookups 300 --pickups 1500 --threads 1 > runs/p30/v5-binding.log 2>&1; \
- .venv/bin/python -W ignore bench/tokenizer.py --model-dir runs/p30/v5 --env frozenlake --env gotoredballgrey --episodes 200 > runs/p30/v5-zeroshot.log 2>&1) &
-(while pgrep -f "bench/textonly.py" > /dev/null; do sleep 10; done; \
- .venv/bin/python -W ignore bench/anatomy.py --env fetch --model runs/p30/v5 --episodes 200 > runs/p30/v5-anatomy.log 2>&1) &
-wait
+python bench/binding.py --model $M --env fetch --episodes 0 --lookups 300 --pickups 1500 --threads 1 > $D/binding.log
+python bench/anatomy.py --env fetch --model $M --episodes 200 > $D/anatomy-fetch.log
+python bench/anatomy.py --env fetch --episodes 200 > $D/anatomy-fetch-bundled.log
+python bench/tokenizer.py --model-dir $M --env frozenlake --env gotoredballgrey --episodes 200 > $D/zeroshot.log
+python bench/tokenizer.py --model-dir $M --env fetch --episodes 200 > $D/zeroshot-fetch.log
