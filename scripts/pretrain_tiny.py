@@ -1,10 +1,8 @@
 """Pretrain the bundled model ``vlmagent-tiny`` (seeded, CPU): from scratch, or on from ``--init``.
 
-The bundled model is (the model card has the time and the results)::
+The bundled model is the defaults (the model card has the time and the results)::
 
-    python scripts/pretrain_tiny.py --out vlmagent/assets/vlmagent-tiny --samples 100000 \
-        --steps 6000 --hidden 64 --intermediate 256 --threads 1
-    rm vlmagent/assets/vlmagent-tiny/value_head.safetensors   # not shipped (model card)
+    python scripts/pretrain_tiny.py --out vlmagent/assets/vlmagent-tiny --threads 1
 
 ``--init DIR`` continues from a model directory (its tokenizer and weights) instead, for a
 further stage on another corpus seed or mix; ``--corpus JSON`` changes the mix (fields of

@@ -11,12 +11,11 @@ from vlmagent.evaluate import evaluate
 from vlmagent.models.loading import bundled_model_dir, load_model
 
 #: Episodes per benchmark (fixed evaluation seeds, seed 0), and whether the paired
-#: difference zero-shot - random must also exceed two standard errors. Measured on these
-#: seeds when the model was bundled (2026-12-17): FrozenLake 0.85 vs 0.00 at 20 episodes
-#: (t = 10.4); GoToRedBallGrey 0.552 vs 0.391 at 80 (t = 3.4); Fetch 0.338 vs 0.244 at 40
-#: (t = 1.0), and t = 1.3 at 200 episodes: on Fetch the edge is real in the mean and small,
-#: so the test asserts the mean only there.
-EPISODES = {"frozenlake": (20, True), "fetch": (40, False), "gotoredballgrey": (80, True)}
+#: difference zero-shot - random must also exceed two standard errors. v5 (2026-12-24) at
+#: 200 episodes: FrozenLake 0.830 vs 0.000, Fetch 0.926 vs 0.296, GoToRedBallGrey 0.530 vs
+#: 0.403 (t 4.6 for v4's 0.529). Until v4 the Fetch edge was small (t 1.3 at 200 episodes)
+#: and only the mean was asserted there.
+EPISODES = {"frozenlake": (20, True), "fetch": (40, True), "gotoredballgrey": (80, True)}
 
 
 def test_bundled_model_is_small_and_complete() -> None:
@@ -75,3 +74,20 @@ def test_zero_shot_beats_random(env: str) -> None:
     if significant:
         stderr = diff.std(ddof=1) / np.sqrt(n)
         assert diff.mean() > 2 * stderr, (zero.mean_return, rand.mean_return, stderr)
+
+
+def test_the_bundled_model_is_the_pretraining_defaults() -> None:
+    """`python scripts/pretrain_tiny.py --out DIR` with no options is the bundled model's
+    recipe: its pretrain.json records the default PretrainConfig and CorpusConfig (what
+    the one command trains; seeded, so the same weights)."""
+    import dataclasses
+    import json
+
+    from vlmagent.pretrain.corpus import CorpusConfig
+    from vlmagent.pretrain.train import PretrainConfig
+
+    record = json.loads((bundled_model_dir() / "pretrain.json").read_text())
+    config = {k: v for k, v in record["config"].items() if k != "corpus_overrides"}
+    assert config == {k: v for k, v in dataclasses.asdict(PretrainConfig()).items()
+                      if k != "corpus_overrides"}
+    assert record["corpus"] == dataclasses.asdict(CorpusConfig())

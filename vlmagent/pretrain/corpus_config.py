@@ -18,9 +18,11 @@ import numpy as np
 TASK_NAMES = ("caption", "spatial", "action", "closer", "trap", "generate", "compare")
 FROZENLAKE_SIZES = (4, 5, 6, 7, 9, 10)
 
-#: Default mix of scene sources (normalised). About a third FrozenLake, a third GoTo
-#: scenes (GoToRedBallGrey-like: one named object among distractors), a third pickup
-#: scenes (Fetch-like: pick the named object, not a distractor).
+#: Default mix of scene sources (normalised). About a quarter FrozenLake, a fifth GoTo
+#: scenes (GoToRedBallGrey-like: one named object among distractors), more than half pickup
+#: scenes (Fetch-like: pick the named object, not a distractor). The pickup share was a
+#: third until v5 (2026-12-24): the comparison "is the object ahead the asked-for one"
+#: needs many decisions before it is learnt at this size (docs/experiments.md).
 DEFAULT_SOURCE_WEIGHTS: dict[str, float] = {
     "frozenlake-4x4": 0.04,
     "frozenlake-5x5": 0.05,
@@ -38,17 +40,17 @@ DEFAULT_SOURCE_WEIGHTS: dict[str, float] = {
     "MiniGrid-GoToObject-8x8-N2-v0": 0.03,
     "MiniGrid-Empty-6x6-v0": 0.01,
     "MiniGrid-Empty-Random-6x6-v0": 0.01,
-    "BabyAI-PickupDist-v0": 0.18,
-    "BabyAI-PickupLoc-v0": 0.14,
+    "BabyAI-PickupDist-v0": 0.45,
+    "BabyAI-PickupLoc-v0": 0.35,
 }
 
 #: (``compare`` is off: with it, a 10% share, and the value loss, the model of 2026-12-20 fit
 #: cloned labels on held-out states far less, see the bundled model's card.)
 DEFAULT_TASK_WEIGHTS: dict[str, float] = {
-    "action": 0.52,
+    "action": 0.6,
     "generate": 0.13,
-    "caption": 0.09,
-    "spatial": 0.13,
+    "caption": 0.06,
+    "spatial": 0.08,
     "closer": 0.09,
     "compare": 0.0,
     "trap": 0.04,
@@ -94,9 +96,9 @@ class CorpusConfig:
     """Samples drawn from one map or env reset, each with its own agent pose and task."""
     max_premoves: int = 6
     """MiniGrid: up to this many random macros move the agent away from the reset pose."""
-    facing_prob: float = 0.2
+    facing_prob: float = 0.4
     """MiniGrid: chance that the agent is put right in front of an object (target or not)."""
-    facing_target_prob: float = 0.15
+    facing_target_prob: float = 0.4
     """MiniGrid: chance that the agent is put right in front of a target of its mission (the
     one state where "pick up" is right: rare on random poses, and the hardest to learn)."""
     paraphrase_prob: float = 0.75

@@ -35,11 +35,14 @@ from vlmagent.provenance import provenance
 
 @dataclass
 class PretrainConfig:
-    """Everything that determines the bundled model (seeded: same config, same weights)."""
+    """Everything that determines the bundled model (seeded: same config, same weights).
+    The defaults are the bundled model's recipe: ``PretrainConfig()`` with the default
+    :class:`~vlmagent.pretrain.corpus.CorpusConfig` is what its ``pretrain.json`` records
+    (``tests/test_bundled_model.py`` checks it)."""
 
-    samples: int = 60_000
+    samples: int = 100_000
     """Corpus size (samples are drawn with replacement for each batch)."""
-    steps: int = 2_000
+    steps: int = 5_500
     """Optimizer steps."""
     batch_size: int = 32
     """Samples per step."""
@@ -53,13 +56,13 @@ class PretrainConfig:
     """Gradient norm clip."""
     seed: int = 0
     """Seeds the corpus, the tokenizer, the weights and the batch order."""
-    hidden: int = 128
+    hidden: int = 64
     """Width of the language model, vision tower and perceiver."""
     layers: int = 4
     """Depth of the language model and the vision tower."""
     heads: int = 4
     """Attention heads."""
-    intermediate: int = 512
+    intermediate: int = 256
     """MLP width."""
     vocab_size: int = 4096
     """Largest BPE vocabulary (special tokens included); training stops earlier when no
@@ -74,15 +77,16 @@ class PretrainConfig:
     """Side of the model's input image (the processor shrinks env frames to this)."""
     patch_size: int = 8
     """Vision transformer patch size."""
-    gate_init: str = "ones"
+    gate_init: str = "zeros"
     """How the gated cross-attention's gates start (Idefics ``alpha_initializer``):
-    ``ones`` open, ``zeros`` closed (the text model alone at first). From scratch only
-    (an ``init`` model keeps its own)."""
+    ``ones`` open, ``zeros`` closed (the text model alone at first: the bundled model's,
+    since v5; open gates slowed the comparison Fetch needs, docs/experiments.md). From
+    scratch only (an ``init`` model keeps its own)."""
     cross_layer_interval: int = 1
     """A cross-attention block before every n-th decoder layer (from scratch only)."""
     render_size: int = 224
     """Side at which corpus scenes are rendered (the envs' default observation size)."""
-    log_every: int = 50
+    log_every: int = 250
     """Steps between log lines."""
     value_coef: float = 0.0
     """Weight of the value head's squared error on the ``action`` samples' value targets

@@ -10,3 +10,5 @@ python bench/anatomy.py --env fetch --model $M --episodes 200 > $D/anatomy-fetch
 python bench/anatomy.py --env fetch --episodes 200 > $D/anatomy-fetch-bundled.log
 python bench/tokenizer.py --model-dir $M --env frozenlake --env gotoredballgrey --episodes 200 > $D/zeroshot.log
 python bench/tokenizer.py --model-dir $M --env fetch --episodes 200 > $D/zeroshot-fetch.log
+python bench/answers.py --episodes 100 --set model=$M --threads 1 > $D/answers.log
+python bench/capacity.py --env gotoredballgrey --states 2048 --steps 1024 --lr 3e-3 --set model=$M > $D/capacity.log
