@@ -12,3 +12,5 @@ python bench/tokenizer.py --model-dir $M --env frozenlake --env gotoredballgrey 
 python bench/tokenizer.py --model-dir $M --env fetch --episodes 200 > $D/zeroshot-fetch.log
 python bench/answers.py --episodes 100 --set model=$M --threads 1 > $D/answers.log
 python bench/capacity.py --env gotoredballgrey --states 2048 --steps 1024 --lr 3e-3 --set model=$M > $D/capacity.log
+python bench/answers.py --episodes 100 --set model=$M --set top_p=0.8 --threads 1 > $D/answers-top-p-0.8.log
+for e in fetch gotoredballgrey frozenlake; do python bench/critic.py --env $e --model $M --envs 16 --steps 256 > $D/critic-$e.log; done
