@@ -15,8 +15,19 @@ head a run starts with (``r2_head``: the head shipped with the model,
 ``value_head.safetensors``, when it has one; else a random head, whose R^2 says nothing),
 as they are, no fit.
 
+``--target distance`` fits the same features to a target without the policy's noise
+instead: each state's distance to success, the steps of the oracle's shortest path in the
+env's own actions (:func:`vlmagent.pretrain.oracle.distance`; states from which none
+succeeds are left out), on the states the zero-shot policy visits in ``--episodes`` episodes
+(held out: the second half of the episodes). A single Monte Carlo return is mostly the
+sampling policy's luck (the parsed position of the mission's object explains 17% of it at
+most), so its R^2 cannot say whether the features read the state; a critic that reads the
+state can predict the distance (the value is a falling function of it). ``r2_head`` is
+then the head's predictions against ``gamma ** (d - 1)``, the oracle's discounted success.
+
     python bench/critic.py --env fetch
     python bench/critic.py --env frozenlake --envs 8 --steps 128
+    python bench/critic.py --env gotoredballgrey --target distance --episodes 128
 
 The last line is one JSON object.
 """
@@ -52,6 +63,33 @@ def mc_returns(rewards: np.ndarray, done: np.ndarray, valid: np.ndarray, gamma: 
             g = rewards[t, i] + gamma * g
             ret[t, i], known[t, i] = g, complete
     return ret, known
+
+
+def oracle_states(agent: object, env_name: str, episodes: int, seed: int
+                  ) -> tuple[dict, np.ndarray, np.ndarray]:
+    """The states the (sampling) agent visits in ``episodes`` episodes (env seeds from
+    ``1000 + seed * 100``) from which the oracle succeeds, the oracle's distance from each,
+    and which are fitted on (the first half of the episodes)."""
+    import torch
+
+    from vlmagent.envs import make_env
+    from vlmagent.episodes import play_episodes, sampling
+    from vlmagent.pretrain import oracle
+
+    envs = [make_env(env_name) for _ in range(8)]
+    decide = sampling(agent, torch.Generator().manual_seed(seed))
+    played = play_episodes(envs, [1000 + seed * 100 + i for i in range(episodes)], decide,
+                           label=oracle.distance)
+    images, texts, y, held = [], [], [], []
+    for ep in played:
+        for st in ep.steps:
+            if st.label > 0:
+                images.append(st.obs["image"])
+                texts.append(st.obs["text"])
+                y.append(float(st.label))
+                held.append(ep.index >= episodes // 2)
+    return ({"image": np.stack(images), "text": texts}, np.asarray(y),
+            ~np.asarray(held))
 
 
 def ridge_r2(x_tr: np.ndarray, y_tr: np.ndarray, x_te: np.ndarray, y_te: np.ndarray) -> float:
@@ -159,6 +197,11 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=128)
     parser.add_argument("--gamma", type=float, default=0.99)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--target", choices=("mc", "distance"), default="mc",
+                        help="mc: each state's Monte Carlo return; distance: the oracle's "
+                             "steps to success (no policy noise)")
+    parser.add_argument("--episodes", type=int, default=128,
+                        help="--target distance: episodes whose states are fitted and scored")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="a VLMConfig field (e.g. model=DIR)")
     args = parser.parse_args()
@@ -175,19 +218,26 @@ def main() -> None:
     seed_everything(args.seed)
     (opts,) = assignments(args.set, VLMConfig)
     agent = make_agent("vlm", env=args.env, **{"model": args.model, **opts})
-    seeds = [1000 + args.seed * 100 + i for i in range(args.envs)]
-    with contextlib.redirect_stdout(io.StringIO()):
-        runner = EnvRunner(make_vec_env(args.env, args.envs), seeds)
-        rollout = collect_rollout(agent, runner, args.steps)
-    done = (rollout.terminated | rollout.truncated).numpy()
-    ret, known = mc_returns(rollout.rewards.numpy(), done, rollout.valid.numpy(), args.gamma)
-    t_idx, n_idx = np.nonzero(known)
-    flat = t_idx * args.envs + n_idx
-    obs = rollout.flat_obs(flat)
-    y = ret[t_idx, n_idx]
-    train = n_idx < args.envs // 2
-    out = {"env": args.env, "states": int(len(y)), "episodes": len(rollout.episodes),
-           "return_std": float(y.std()), "machine": f"{platform.machine()} {os.cpu_count()} cores"}
+    if args.target == "distance":
+        with contextlib.redirect_stdout(io.StringIO()):
+            obs, y, train = oracle_states(agent, args.env, args.episodes, args.seed)
+        n_episodes = args.episodes
+    else:
+        seeds = [1000 + args.seed * 100 + i for i in range(args.envs)]
+        with contextlib.redirect_stdout(io.StringIO()):
+            runner = EnvRunner(make_vec_env(args.env, args.envs), seeds)
+            rollout = collect_rollout(agent, runner, args.steps)
+        done = (rollout.terminated | rollout.truncated).numpy()
+        ret, known = mc_returns(rollout.rewards.numpy(), done, rollout.valid.numpy(),
+                                args.gamma)
+        t_idx, n_idx = np.nonzero(known)
+        obs = rollout.flat_obs(t_idx * args.envs + n_idx)
+        y = ret[t_idx, n_idx]
+        train = n_idx < args.envs // 2
+        n_episodes = len(rollout.episodes)
+    out = {"env": args.env, "target": args.target, "states": int(len(y)),
+           "episodes": n_episodes, "return_std": float(y.std()),
+           "machine": f"{platform.machine()} {os.cpu_count()} cores"}
     with torch.no_grad():
         for name in VALUE_INPUTS:
             agent.scorer.value_input = name
@@ -204,7 +254,7 @@ def main() -> None:
             out[f"r2_{name}_mlp"] = round(nonlinear, 3)
             print(f"{args.env}: value input {name:9s} held-out R^2 {r2:+.3f} "
                   f"(an MLP on it: {nonlinear:+.3f}; {len(y)} states, "
-                  f"{len(rollout.episodes)} episodes)", flush=True)
+                  f"{n_episodes} episodes)", flush=True)
         agent.scorer.value_input = agent.cfg.value_input
         # The hidden state where the actions are predicted (the policy head's input).
         feats = []
@@ -238,6 +288,8 @@ def main() -> None:
                      for k, v in obs.items()}
             pred.append(agent.value(batch).double().numpy())
         p, yt = np.concatenate(pred), y[~train]
+        if args.target == "distance":  # the head predicts a value, not a distance
+            yt = args.gamma ** (yt - 1)
         r2_head = 1.0 - float(((p - yt) ** 2).mean() / max(yt.var(), 1e-12))
     shipped = agent.value_head_source is not None
     out.update(r2_head=round(r2_head, 3), head="shipped" if shipped else "random",

@@ -456,3 +456,30 @@ def test_value_targets_fall_with_the_distance_to_success(corpus) -> None:
     assert gen._value(1, None) == 1.0 and gen._value(3, None) == pytest.approx(0.45 ** 2)
     assert gen._value(2, 10) == pytest.approx(0.45 * (1 - 0.9 * 2 / 10))
     assert gen._value(0, None) == 0.0 and gen._value(-1, 64) == 0.0
+
+
+@pytest.mark.parametrize("env_name", ["frozenlake", "fetch", "gotoredballgrey"])
+def test_oracle_distance_counts_down_along_the_oracles_path(env_name: str) -> None:
+    """oracle.distance on a benchmark env (the critic benchmark's target): following the
+    oracle's best actions, it falls by one per step and reaches 1 on the step that
+    succeeds."""
+    from vlmagent.envs import make_env
+    from vlmagent.pretrain import oracle
+
+    env = make_env(env_name)
+    rng = np.random.default_rng(0)
+    solved = 0
+    for seed in range(8):
+        quiet_reset(env, seed=seed)
+        d = oracle.distance(env)
+        if d < 0:
+            continue
+        while True:
+            _, r, term, trunc, _ = env.step(int(rng.choice(oracle.best_actions(env))))
+            if term or trunc:
+                break
+            assert oracle.distance(env) == d - 1
+            d -= 1
+        assert d == 1 and r > 0
+        solved += 1
+    assert solved >= 6

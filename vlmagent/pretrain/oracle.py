@@ -340,7 +340,26 @@ def best_actions(env: Any) -> list[int]:
     if hasattr(u, "desc") and hasattr(u, "s"):  # FrozenLake
         row, col = divmod(int(u.s), u.desc.shape[1])
         return frozenlake_best_actions(u.desc, row, col)
+    return minigrid_best_actions(*_minigrid_problem(env))
+
+
+def _minigrid_problem(env: Any) -> tuple[Any, Any, int, list[tuple[int, int]], str,
+                                         tuple[tuple[int, ...], ...]]:
+    """The search's arguments for a MiniGrid env's current state, in its own actions."""
+    u = env.unwrapped
     names = tuple(env.get_wrapper_attr("action_names"))
     plans = NATIVE_PLANS if names == NATIVE_MINIGRID_ACTIONS else MACRO_PLANS
     task, targets = env_task(u)
-    return minigrid_best_actions(u.grid, u.agent_pos, u.agent_dir, targets, task, plans)
+    return u.grid, u.agent_pos, u.agent_dir, targets, task, plans
+
+
+def distance(env: Any) -> int:
+    """Steps of the oracle's shortest success from a vlmagent env's current state, in the
+    env's own actions (FrozenLake's moves, the paper's macros or MiniGrid's native
+    actions; the last one included), or -1 where none succeeds: :func:`best_actions`'
+    search, its length instead of its first steps."""
+    u = env.unwrapped
+    if hasattr(u, "desc") and hasattr(u, "s"):  # FrozenLake
+        row, col = divmod(int(u.s), u.desc.shape[1])
+        return int(frozenlake_distances(u.desc)[row, col])
+    return minigrid_distance(*_minigrid_problem(env))
