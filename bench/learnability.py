@@ -278,7 +278,8 @@ def train_cells(args: argparse.Namespace, envs: list[str], agents: list[str],
         print(f"{env} {agent} seed {seed}: being trained by another process, left to it")
     if set(agents) != set(LABELS) or busy:
         cells = []
-        for cell in plan(args.out, envs, [a for a in agents if a in TRAINED], args.seeds):
+        trained = [a for a in agents if a in TRAINED]  # none: only fixed agents were run
+        for cell in plan(args.out, envs, trained, args.seeds) if trained else []:
             if (cell.env, cell.agent, cell.seed) in busy:
                 continue
             for budget in budgets:

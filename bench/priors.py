@@ -4,11 +4,11 @@
 Plays the zero-shot policy (sampling) for ``--episodes`` episodes of up to ``--steps``
 steps per env and action set, and for every state measures each action's gap: the best
 action's Eq. 1 score minus its own, in nats. Printed per env: how many actions per state
-are more than 4, 6, 8, 10 and 12 nats below the best, the median and the smallest of the
-states' largest gaps, and on FrozenLake the gaps of the moves into an adjacent trap (the
-actions the prior should rule out for a reason). A cutoff should sit between what the
-prior dislikes (the paper's envs) and what it has never heard of (MiniGrid's native
-actions, spelled in tokens the model never predicted).
+are more than 4, 6, 8, 10, 12, 16, 24 and 32 nats below the best, the median and the
+smallest of the states' largest gaps, and on FrozenLake the gaps of the moves into an
+adjacent trap (the actions the prior should rule out for a reason). A cutoff should sit
+between what the prior dislikes (the paper's envs) and what it has never heard of
+(MiniGrid's native actions, spelled in tokens the model never predicted).
 
     python bench/priors.py
     python bench/priors.py --set model=DIR --episodes 50
@@ -30,7 +30,7 @@ import numpy as np
 
 CASES = (("frozenlake", {}), ("fetch", {}), ("gotoredballgrey", {}),
          ("fetch", {"actions": "native"}), ("gotoredballgrey", {"actions": "native"}))
-MARGINS = (4, 6, 8, 10, 12)
+MARGINS = (4, 6, 8, 10, 12, 16, 24, 32)
 
 
 def main() -> None:
