@@ -80,7 +80,7 @@ def test_unknown_agent_kind_is_a_one_line_error():
     assert preset_names("random") == preset_names("cnn") == ["default", "paper"]
     assert preset_agent_options("default", "cnn") == {}
     assert preset_agent_options("default", "vlm") == {
-        "detach_value": True, "lora_layers": 2, "policy_head": True, "prior_cutoff": 12.0}
+        "detach_value": True, "lora_layers": 2, "policy_head": True, "prior_cutoff": 24.0}
     with pytest.raises(VlmAgentError, match="unknown preset 'huge' for agent 'vlm'"):
         preset_agent_options("huge", "vlm")
 

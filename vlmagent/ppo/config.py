@@ -372,10 +372,13 @@ AGENT_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         # top two, 0.68 every layer; return +0.01, +0.31, +0.32), and the update runs two
         # layers of four. The policy head, and actions the prior never heard of taken as
         # unknown (prior_cutoff): where the model's prior is wrong, PPO can still move the
-        # policy (README, "Why the policy could not be moved"). The paper preset keeps
+        # policy (README, "Why the policy could not be moved"). 24 nats: the bundled
+        # model (v5) puts every unknown native action more than 24 below the best and no
+        # action of the paper's envs that far (12 took a few wrong pickups on Fetch as
+        # unknown: -0.015 at the start, t -4.2; bench/priors.py). The paper preset keeps
         # every layer and plain Eq. 1.
         "default": {"detach_value": True, "lora_layers": 2, "policy_head": True,
-                    "prior_cutoff": 12.0},
+                    "prior_cutoff": 24.0},
     },
 }
 
