@@ -22,8 +22,9 @@ succeeds are left out), on the states the zero-shot policy visits in ``--episode
 (held out: the second half of the episodes). A single Monte Carlo return is mostly the
 sampling policy's luck (the parsed position of the mission's object explains 17% of it at
 most), so its R^2 cannot say whether the features read the state; a critic that reads the
-state can predict the distance (the value is a falling function of it). ``r2_head`` is
-then the head's predictions against ``gamma ** (d - 1)``, the oracle's discounted success.
+state can predict the distance (the value is a falling function of it). The head is then
+scored by ``head_rank``, the correlation of its predictions with minus the distance (does
+it rank nearer states higher?), not by an R^2 on another scale.
 
     python bench/critic.py --env fetch
     python bench/critic.py --env frozenlake --envs 8 --steps 128
@@ -288,14 +289,18 @@ def main() -> None:
                      for k, v in obs.items()}
             pred.append(agent.value(batch).double().numpy())
         p, yt = np.concatenate(pred), y[~train]
-        if args.target == "distance":  # the head predicts a value, not a distance
-            yt = args.gamma ** (yt - 1)
+    shipped = "shipped" if agent.value_head_source is not None else "random"
+    out.update(head=shipped, head_mean=round(float(p.mean()), 3))
+    if args.target == "distance":  # the head predicts a value, not a distance
+        rank = float(np.corrcoef(p, -yt)[0, 1]) if p.std() > 0 else float("nan")
+        out["head_rank"] = round(rank, 3)
+        print(f"{args.env}: the {shipped} value head's own predictions against minus the "
+              f"distance: correlation {rank:+.3f}")
+    else:
         r2_head = 1.0 - float(((p - yt) ** 2).mean() / max(yt.var(), 1e-12))
-    shipped = agent.value_head_source is not None
-    out.update(r2_head=round(r2_head, 3), head="shipped" if shipped else "random",
-               head_mean=round(float(p.mean()), 3), return_mean=round(float(yt.mean()), 3))
-    print(f"{args.env}: the {'shipped' if shipped else 'random'} value head's own predictions "
-          f"held-out R^2 {r2_head:+.3f} (mean {p.mean():.3f}, return mean {yt.mean():.3f})")
+        out.update(r2_head=round(r2_head, 3), return_mean=round(float(yt.mean()), 3))
+        print(f"{args.env}: the {shipped} value head's own predictions held-out R^2 "
+              f"{r2_head:+.3f} (mean {p.mean():.3f}, return mean {yt.mean():.3f})")
     print(json.dumps(out))
 
 
