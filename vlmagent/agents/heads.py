@@ -64,10 +64,12 @@ def policy_logits(scores: torch.Tensor, head: torch.Tensor, cutoff: float = 0.0
     ``scores + head``: the head is a residual on the model's prior. With ``cutoff`` > 0, an
     action whose score is more than ``cutoff`` nats below the state's best is taken as
     *unknown* to the model rather than as judged by it (action texts the bundled model
-    never saw score more than 24 nats below the best, 60-100 at most; on the paper's envs
-    no action of it is ever 24 below, a few 12-16 on Fetch: `bench/priors.py`): it is scored as the state's average known action (the log of the known
-    actions' mean probability), so it is tried and learned like the others instead of
-    never being sampled. A state with no unknown action is scored as without the cutoff."""
+    never saw score more than 24 nats below the best, 60-100 in most states; on the
+    paper's envs no action of it is ever 24 below, a few 12-16 on Fetch:
+    `bench/priors.py`): it is scored as the state's average known action (the log of the
+    known actions' mean probability), so it is tried and learned like the others instead
+    of never being sampled. A state with no unknown action is scored as without the
+    cutoff."""
     if cutoff > 0:
         best = scores.max(-1, keepdim=True).values
         unknown = scores < best - cutoff  # (B, A); the best action is always known
