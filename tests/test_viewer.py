@@ -391,6 +391,46 @@ def test_compare_html_holds_the_figure_tables_and_findings(zeroshot_pages, tmp_p
         assert f"<th>{html_lib.escape(col)}</th>" in text
 
 
+def test_grid_records_first_seed_episodes_and_compare_html_links_them(tmp_path) -> None:
+    """`compare --env ... --record 2`: each env and agent's seed-1 evaluation keeps its first
+    2 episodes as the viewer's page beside its result (the same episodes: seeds, returns,
+    lengths); seed 2 has none; `compare --html` copies the pages beside the report and
+    links them."""
+    from vlmagent.evaluate import EpisodeStats
+    from vlmagent.rundir import EPISODES_PAGE
+
+    grid = tmp_path / "grid"
+    res = invoke("compare", "--env", "frozenlake", "--agents", "zeroshot,random", "--seeds", "2",
+                 "--episodes", "3", "--record", "2", "--image-size", "48", "--out", grid,
+                 "--json")
+    assert res.exit_code == 0, res.output
+    for agent in ("zeroshot", "random"):
+        cell = grid / "frozenlake" / f"{agent}-seed1"
+        row = json.loads((cell / "result.json").read_text())
+        text = (cell / EPISODES_PAGE).read_text()
+        page = Page(text)
+        check_self_contained(page, text)
+        first = EpisodeStats.from_dict(row)
+        first.seeds, first.returns, first.lengths = (first.seeds[:2], first.returns[:2],
+                                                     first.lengths[:2])
+        check_structure(page, first)
+        assert not (grid / "frozenlake" / f"{agent}-seed2" / EPISODES_PAGE).exists()
+    report = tmp_path / "docs" / "fig.html"
+    report.parent.mkdir()
+    res = invoke("compare", grid, "--out", tmp_path / "docs" / "fig.png", "--html", report)
+    assert res.exit_code == 0, res.output
+    text = report.read_text()
+    links = sorted(a["href"] for t, a in Page(text).tags if t == "a" and "href" in a)
+    assert links == ["fig-episodes/frozenlake-random-seed1.html",
+                     "fig-episodes/frozenlake-zeroshot-seed1.html"]
+    for href in links:
+        name = href.split("/")[1].removeprefix("frozenlake-").removesuffix(".html")
+        copied = (report.parent / href).read_text()
+        assert copied == (grid / "frozenlake" / name / EPISODES_PAGE).read_text()
+    res = invoke("compare", "--env", "frozenlake", "--record", "-1", "--out", grid)
+    assert res.exit_code == 2 and "--record must not be negative" in res.output
+
+
 # ---------------------------------------------------------------- in a real browser
 
 

@@ -424,8 +424,13 @@ def compare(
         typer.Option("--model", "-m", help="Grid: the VLM (hub id or local model directory)."),
     ] = None,
     episodes: Annotated[
-        int, typer.Option("--episodes", help="Grid: episodes per zero-shot/random seed.")
+        int, typer.Option("--episodes", help="Grid: evaluation episodes per seed (zero-shot, "
+                          "random and each trained agent's final policy).")
     ] = 20,
+    record: Annotated[
+        int, typer.Option("--record", help="Grid: keep this many of each env and "
+                          "agent's first-seed evaluation episodes step by step, for --html.")
+    ] = 1,
     out: Annotated[
         Path | None,
         typer.Option(
@@ -458,7 +463,7 @@ def compare(
             done = grid.run_grid(
                 grid_dir, env, [a.strip() for a in agents.split(",") if a.strip()], seeds,
                 total_steps=total_steps, episodes=episodes, model=model,
-                env_options=env_options(env_opts), progress=bars,
+                env_options=env_options(env_opts), progress=bars, record=record,
             )
         if done.interrupted is not None:
             typer.echo(f"{done.interrupted.message}\ngrid stopped; run the same command to "

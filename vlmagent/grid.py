@@ -13,6 +13,11 @@ evaluated if its result is missing), one without is resumed exactly from its lat
 checkpoint (or restarted if it never wrote one), a result.json is skipped. So an
 interrupted grid continues where it stopped.
 
+With ``record=N`` the evaluation of each env and agent's first seed also keeps its first N
+episodes step by step, as the episode viewer's page ``episodes.html`` beside its
+result.json (:data:`EPISODES_PAGE`); ``compare --html`` links them. A cell evaluated before
+(or without) it has no page: the grid does not re-evaluate a finished cell for one.
+
 Each cell is made with the same library calls as ``vlmagent train`` / ``vlmagent
 zeroshot`` (:mod:`vlmagent.runs`): the grid adds no training logic of its own.
 :func:`run_grid` is the whole loop with its interrupt policy; the CLI only draws its
@@ -31,7 +36,7 @@ from typing import Any, Protocol
 from vlmagent.agents import kind_options
 from vlmagent.agents.lineup import GRID_AGENTS, GridAgent
 from vlmagent.errors import RunInUse, VlmAgentError
-from vlmagent.rundir import RunDir, has_result
+from vlmagent.rundir import EPISODES_PAGE, RunDir, has_result
 
 
 @dataclass(frozen=True)
@@ -113,13 +118,24 @@ def run_cell(
     on_episode: Callable[[int, float, int], None] | None = None,
     ppo_overrides: dict[str, Any] | None = None,
     vlm_options: dict[str, Any] | None = None,
+    record: int = 0,
 ) -> Any:
     """Make one cell (whatever :meth:`Cell.state` says is missing). ``ppo_overrides``: PPO
     settings of the train cells beyond the preset's (e.g. ``checkpoint_every``);
-    ``vlm_options``: VLM settings of the VLM cells beyond the preset's."""
+    ``vlm_options``: VLM settings of the VLM cells beyond the preset's; ``record``: episodes
+    of a seed-1 cell's evaluation kept as its :data:`EPISODES_PAGE`."""
     from vlmagent import runs
 
     env_opts = dict(env_options or {})
+
+    def page(folder: Path) -> dict[str, Any]:
+        """The episode-page arguments of an evaluation written to ``folder``."""
+        if record <= 0 or cell.seed != 1:
+            return {}
+        folder.mkdir(parents=True, exist_ok=True)  # the page's path is checked before the run
+        return {"html": folder / EPISODES_PAGE, "html_episodes": record,
+                "html_title": f"{cell.env}: {cell.agent}, seed {cell.seed}"}
+
     state = cell.state()
     if state == "done":
         return None
@@ -160,6 +176,7 @@ def run_cell(
             agent, cell.env, cell.eval_path, kind="eval", episodes=episodes, seed=cell.seed,
             env_options=dict(info.get("env_options") or env_opts), on_episode=on_episode,
             extra={"checkpoint": str(final.resolve()), "global_step": info.get("global_step")},
+            **page(cell.eval_path),
         ).row
     agent = runs.build_agent(cell.kind, cell.env, env_opts, options, cell.seed)
     # Zero-shot is the VLM's starting policy (no adapters, no policy head or its mixture);
@@ -168,7 +185,7 @@ def run_cell(
     with start if start is not None else contextlib.nullcontext():
         return runs.evaluate_to_result(
             agent, cell.env, cell.path, kind="zeroshot", episodes=episodes, seed=cell.seed,
-            env_options=env_opts, on_episode=on_episode,
+            env_options=env_opts, on_episode=on_episode, **page(cell.path),
         ).row
 
 
@@ -216,6 +233,7 @@ def run_grid(
     progress: GridProgress | None = None,
     ppo_overrides: dict[str, Any] | None = None,
     vlm_options: dict[str, Any] | None = None,
+    record: int = 0,
 ) -> GridRun:
     """Make every cell of the grid that is not done yet (:func:`plan`, :func:`run_cell`).
 
@@ -223,6 +241,8 @@ def run_grid(
     finished update; the grid stops there (returning that result in
     :attr:`GridRun.interrupted`) and the same call later continues from it.
     """
+    if record < 0:
+        raise VlmAgentError(f"--record must not be negative, not {record}")
     cells = plan(out, envs, agents, seeds)
     todo = [c for c in cells if c.state() != "done"]
     if progress is not None:
@@ -251,7 +271,7 @@ def run_grid(
             result = run_cell(cell, total_steps=total_steps, episodes=episodes, model=model,
                               env_options=env_options, on_update=on_update,
                               on_episode=on_episode, ppo_overrides=ppo_overrides,
-                              vlm_options=vlm_options)
+                              vlm_options=vlm_options, record=record)
         except RunInUse:  # another grid took the run between the look and the lock
             busy.append(cell)
             if progress is not None:

@@ -35,6 +35,9 @@ EVALS = "eval.jsonl"
 HELDOUT = "heldout.json"
 PROBE = "probe.json"
 RESULT = "result.json"
+#: The episode viewer's page of a result's recorded episodes, beside its result.json
+#: (``compare --env ... --record N``; ``compare --html`` links it).
+EPISODES_PAGE = "episodes.html"
 """The one file of an evaluation folder (``zeroshot``, ``eval``)."""
 _TENSORBOARD = "tensorboard"
 _LOCK = ".lock"

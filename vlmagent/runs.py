@@ -243,13 +243,15 @@ def evaluate_to_result(
     gif: Path | None = None,
     html: Path | None = None,
     html_title: str = "",
+    html_episodes: int | None = None,
 ) -> Evaluation:
     """Evaluate ``agent`` on ``episodes`` fixed episodes, build the result row
     (:func:`result_row`, ``kind`` = ``zeroshot`` or ``eval``, plus ``extra``) and write it
     to the result file of ``out_dir``.
 
     ``gif``: also an animated GIF of one episode; ``html``: also the episode viewer's page
-    of every episode (:mod:`vlmagent.viewer`); both paths are recorded in the row.
+    (:mod:`vlmagent.viewer`) of the first ``html_episodes`` episodes (None: every one); both
+    paths are recorded in the row.
     """
     from vlmagent.evaluate import evaluate
     from vlmagent.fileio import write_json_atomic
@@ -257,7 +259,7 @@ def evaluate_to_result(
     env_opts = dict(env_options or {})
     stats = evaluate(agent, env, episodes=episodes, seed=seed, greedy=greedy,
                      env_options=env_opts, on_episode=on_episode,
-                     record=episodes if html is not None else 0)
+                     record=0 if html is None else min(episodes, html_episodes or episodes))
     policy = agent_policy(agent)
     row = result_row(kind, env, agent.kind, agent_model(agent), seed, greedy, stats,
                      **({} if policy is None else {"policy": policy}), **(extra or {}))

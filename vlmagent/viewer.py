@@ -137,10 +137,12 @@ def write_episode_report(path: Path | str, records: Sequence[EpisodeRecord], age
 
 
 def compare_report_html(result: Mapping[str, Any], figure_png: bytes, *,
-                        title: str = "vlmagent compare") -> str:
+                        title: str = "vlmagent compare",
+                        episodes: Sequence[tuple[str, str, str, str]] = ()) -> str:
     """``vlmagent compare``'s figure (inline PNG), one summary table per env, the findings
     and the run folders behind each label, as one page (``result``: what
-    :func:`vlmagent.compare.compare` returns)."""
+    :func:`vlmagent.compare.compare` returns). ``episodes``: (env, label, run folder, link)
+    of the recorded episodes' pages to link."""
     from vlmagent.compare import (
         FINDINGS_COLUMNS,
         SUMMARY_COLUMNS,
@@ -177,17 +179,48 @@ def compare_report_html(result: Mapping[str, Any], figure_png: bytes, *,
     if runs:
         parts.append("<h2>Run folders</h2>")
         parts.append(table(("env", "label", "folder"), runs, "runs"))
+    if episodes:
+        parts.append("<h2>Recorded episodes (step by step)</h2>")
+        body = "".join(f"<tr><td>{esc(env)}</td><td>{esc(label)}</td><td>{esc(run)}</td>"
+                       f'<td><a href="{esc(href)}">{esc(href)}</a></td></tr>'
+                       for env, label, run, href in episodes)
+        parts.append('<table class="grid episodes"><thead><tr><th>env</th><th>label</th>'
+                     f"<th>run</th><th>page</th></tr></thead><tbody>{body}</tbody></table>")
     return page_html(title, "".join(parts))
 
 
 def write_compare_report(path: Path | str, result: Mapping[str, Any], *,
                          title: str = "vlmagent compare") -> int:
     """:func:`compare_report_html` with the figure compare wrote (``result["png"]``), written
-    atomically to ``path``; returns the page's size in bytes."""
+    atomically to ``path``; returns the size in bytes of it and the episode pages it links.
+
+    A result folder with recorded episodes (:data:`~vlmagent.rundir.EPISODES_PAGE`, written by
+    ``compare --env ... --record N``) has its page copied into the folder ``PATH-episodes/``
+    beside the report (as ``ENV-RUN.html``) and linked, so the report and its episodes move
+    together (e.g. into ``docs/``)."""
+    from vlmagent.fileio import write_text_atomic
+    from vlmagent.rundir import EPISODES_PAGE
+
     png = result.get("png")
     if not png:
         raise VlmAgentError("compare wrote no figure to put in the HTML report")
-    return write_page(path, compare_report_html(result, Path(png).read_bytes(), title=title))
+    path = check_html_path(path)
+    folder = path.parent / f"{path.stem}-episodes"
+    links, size = [], 0
+    for env, labels in (result.get("envs") or {}).items():
+        for label, entry in labels.items():
+            for run in entry.get("runs", []):
+                page = Path(run) / EPISODES_PAGE
+                if not page.is_file():
+                    continue
+                name = f"{env.replace('/', '_')}-{Path(run).name}.html"
+                if any(href.endswith("/" + name) for *_, href in links):  # same-named runs
+                    name = f"{env.replace('/', '_')}-{Path(run).name}-{len(links)}.html"
+                write_text_atomic(folder / name, page.read_text())
+                size += (folder / name).stat().st_size
+                links.append((env, label, Path(run).name, f"{folder.name}/{name}"))
+    return size + write_page(path, compare_report_html(result, Path(png).read_bytes(),
+                                                       title=title, episodes=links))
 
 
 # ---------------------------------------------------------------- in a browser
