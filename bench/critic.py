@@ -26,8 +26,15 @@ state can predict the distance (the value is a falling function of it). The head
 scored by ``head_rank``, the correlation of its predictions with minus the distance (does
 it rank nearer states higher?), not by an R^2 on another scale.
 
+``--attention`` adds an attention-pooling head trained on every token's hidden state of the
+state prompt (``r2_attention``: does the information sit in other tokens than the last?),
+``--tune STEPS`` the value path trained end to end on the training states (``r2_tuned``:
+LoRA on the top two layers and the value head, the input not detached; can the trunk learn
+to carry it?), both early-stopped on training states and scored on the held-out ones.
+
     python bench/critic.py --env fetch
     python bench/critic.py --env frozenlake --envs 8 --steps 128
+    python bench/critic.py --env fetch --target distance --attention --tune 2000
     python bench/critic.py --env gotoredballgrey --target distance --episodes 128
 
 The last line is one JSON object.
@@ -190,6 +197,106 @@ def mlp_r2(x_tr: np.ndarray, y_tr: np.ndarray, x_te: np.ndarray, y_te: np.ndarra
     return 1.0 - err / max(float(yb.var(unbiased=False)), 1e-12)
 
 
+def attention_r2(seqs: list, y: np.ndarray, train: np.ndarray, seed: int = 0,
+                 epochs: int = 300) -> float:
+    """Held-out R^2 of an attention-pooling head trained on each state prompt's token hidden
+    states (``seqs``: one (L, H) tensor per state): 4 learned softmax poolings over the
+    tokens, then an MLP, early-stopped on the last quarter of the training states. Can a
+    head that may look at every token (the numbers of the description, say) read what the
+    last token does not carry?"""
+    import torch
+
+    length = max(q.shape[0] for q in seqs)
+    x = torch.zeros(len(seqs), length, seqs[0].shape[1])
+    m = torch.zeros(len(seqs), length, dtype=torch.bool)
+    for i, q in enumerate(seqs):
+        x[i, :q.shape[0]], m[i, :q.shape[0]] = q, True
+    idx = np.nonzero(train)[0]
+    fit_i, val_i, test_i = idx[:len(idx) * 3 // 4], idx[len(idx) * 3 // 4:], np.nonzero(~train)[0]
+    mu, sd = y[fit_i].mean(), y[fit_i].std() + 1e-12
+    yt = torch.tensor((y - mu) / sd, dtype=torch.float32)
+    torch.manual_seed(seed)
+    heads, width, hidden = 4, 64, x.shape[-1]
+    norm, key = torch.nn.LayerNorm(hidden), torch.nn.Linear(hidden, heads)
+    val = torch.nn.Linear(hidden, width)
+    out = torch.nn.Sequential(torch.nn.Linear(heads * width, width), torch.nn.Tanh(),
+                              torch.nn.Linear(width, 1))
+    mods = torch.nn.ModuleList([norm, key, val, out])
+
+    def predict(ii: np.ndarray) -> torch.Tensor:
+        h = norm(x[ii])
+        w = key(h).masked_fill(~m[ii][:, :, None], -1e9).softmax(1)  # (B, L, heads)
+        return out(torch.einsum("blk,blw->bkw", w, val(h)).flatten(1)).squeeze(-1)
+
+    def r2(ii: np.ndarray) -> float:
+        with torch.no_grad():
+            p = predict(ii).double().numpy() * sd + mu
+        return 1.0 - float(((p - y[ii]) ** 2).mean() / max(y[ii].var(), 1e-12))
+
+    opt = torch.optim.AdamW(mods.parameters(), lr=3e-3, weight_decay=1e-2)
+    rng = np.random.default_rng(seed)
+    best, best_state = -np.inf, None
+    with torch.enable_grad():
+        for epoch in range(epochs):
+            for batch in np.array_split(rng.permutation(fit_i), max(1, len(fit_i) // 64)):
+                opt.zero_grad()
+                ((predict(batch) - yt[batch]) ** 2).mean().backward()
+                opt.step()
+            if epoch % 5 == 4 and (v := r2(val_i)) > best:
+                best, best_state = v, {k: t.clone() for k, t in mods.state_dict().items()}
+    mods.load_state_dict(best_state)
+    return r2(test_i)
+
+
+def tuned_r2(env: str, model: str, opts: dict, obs: dict, y: np.ndarray, train: np.ndarray,
+             steps: int, seed: int = 0) -> tuple[float, float]:
+    """(held-out R^2, R^2 on the early-stopping states) of the value path trained end to end
+    on the training states: a fresh agent whose LoRA adapters on the top two layers and
+    value head learn the target (the value input NOT detached, as the default preset does),
+    Adam lr 1e-3, batches of 32, ``steps`` steps, the step with the best R^2 on the last
+    quarter of the training states kept. Can the trunk learn to read the state where its
+    frozen features do not?"""
+    import torch
+
+    from vlmagent.agents import make_agent
+
+    agent = make_agent("vlm", env=env, **{"model": model, **opts, "lora_layers": 2,
+                                          "detach_value": False, "policy_head": False,
+                                          "seed": seed})
+    idx = np.nonzero(train)[0]
+    fit_i, val_i, test_i = idx[:len(idx) * 3 // 4], idx[len(idx) * 3 // 4:], np.nonzero(~train)[0]
+    mu, sd = y[fit_i].mean(), y[fit_i].std() + 1e-12
+    yt = torch.tensor((y - mu) / sd, dtype=torch.float32)
+
+    def batch(ii: np.ndarray) -> dict:
+        return {"image": obs["image"][ii], "text": [obs["text"][j] for j in ii]}
+
+    def r2(ii: np.ndarray) -> float:
+        agent.train(False)
+        with torch.no_grad():
+            p = torch.cat([agent.policy(batch(ii[j:j + 64]))[1] for j in range(0, len(ii), 64)])
+        agent.train(True)
+        p = p.double().numpy() * sd + mu
+        return 1.0 - float(((p - y[ii]) ** 2).mean() / max(y[ii].var(), 1e-12))
+
+    params = [p for group in agent.trainable_groups().values() for p in group]
+    opt = torch.optim.Adam(params, lr=1e-3)
+    rng = np.random.default_rng(seed)
+    best, best_test = -np.inf, float("nan")
+    agent.train(True)
+    with torch.enable_grad():
+        for step in range(1, steps + 1):
+            b = rng.choice(fit_i, 32, replace=False)
+            opt.zero_grad()
+            ((agent.policy(batch(b))[1] - yt[b]) ** 2).mean().backward()
+            opt.step()
+            if step % 200 == 0 and (v := r2(val_i)) > best:
+                best, best_test = v, r2(test_i)
+                print(f"{env}: tuned value path, step {step}: early-stopping R^2 {v:+.3f}, "
+                      f"held-out {best_test:+.3f}", flush=True)
+    return best_test, float(best)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="fetch")
@@ -205,6 +312,11 @@ def main() -> None:
                         help="--target distance: episodes whose states are fitted and scored")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="a VLMConfig field (e.g. model=DIR)")
+    parser.add_argument("--attention", action="store_true",
+                        help="also an attention-pooling head on every token's hidden state")
+    parser.add_argument("--tune", type=int, default=0, metavar="STEPS",
+                        help="also the value path trained end to end (LoRA on the top two "
+                             "layers + the head) for STEPS steps")
     args = parser.parse_args()
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     import torch
@@ -281,6 +393,16 @@ def main() -> None:
         print(f"{args.env}: where the mission's object is (from the description) held-out "
               f"R^2 {r2:+.3f} (an MLP: {out['r2_target_mlp']:+.3f}), a rough ceiling",
               flush=True)
+        if args.attention:
+            seqs = []
+            for i in range(0, len(y), 32):
+                enc = agent._encode(obs["image"][i:i + 32], list(obs["text"][i:i + 32]))
+                hidden = agent.scorer.forward.packed_hidden(enc)[0]
+                seqs += [hidden[b, :enc.value_pos[b] + 1].float().clone()
+                         for b in range(enc.batch_size)]
+            out["r2_attention"] = round(attention_r2(seqs, y, train, args.seed), 3)
+            print(f"{args.env}: an attention-pooling head on every token's hidden state "
+                  f"held-out R^2 {out['r2_attention']:+.3f}", flush=True)
         held = np.nonzero(~train)[0]
         pred = []
         for i in range(0, len(held), 32):
@@ -301,6 +423,12 @@ def main() -> None:
         out.update(r2_head=round(r2_head, 3), return_mean=round(float(yt.mean()), 3))
         print(f"{args.env}: the {shipped} value head's own predictions held-out R^2 "
               f"{r2_head:+.3f} (mean {p.mean():.3f}, return mean {yt.mean():.3f})")
+    if args.tune:
+        r2, early = tuned_r2(args.env, args.model, opts, obs, y, train, args.tune, args.seed)
+        out.update(r2_tuned=round(r2, 3), r2_tuned_early_stop=round(early, 3),
+                   tune_steps=args.tune)
+        print(f"{args.env}: the value path trained end to end ({args.tune} steps) held-out "
+              f"R^2 {r2:+.3f} (early-stopping states {early:+.3f})", flush=True)
     print(json.dumps(out))
 
 
