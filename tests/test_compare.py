@@ -403,7 +403,15 @@ def test_findings_are_paired_on_common_episodes_against_hand_computed_values(tmp
     q3 = by_claim["Q3"]  # PPO eval - zero-shot: 0, 1, 0.5, 0
     assert (q3["a"], q3["b"]) == ("VLM-PPO (eval)", "VLM zero-shot")
     assert q3["mean_diff"] == pytest.approx(0.375) and q3["mean_a"] == pytest.approx(0.875)
+    # Each seed alone: Q2 seed 1 pairs 10, 11 (1 - 0, 0 - 0), seed 2 pairs 20, 21 (0, 0.5).
+    each = {s["seed"]: s for s in q2["each_seed"]}
+    assert sorted(each) == [1, 2] and (each[1]["n"], each[2]["n"]) == (2, 2)
+    assert each[1]["mean_diff"] == pytest.approx(0.5)
+    assert each[2]["mean_diff"] == pytest.approx(0.25)
+    assert each[2]["t"] == pytest.approx(0.25 / (np.std([0.0, 0.5], ddof=1) / np.sqrt(2)))
+    assert [s["mean_diff"] for s in q3["each_seed"]] == pytest.approx([0.5, 0.25])
     md = findings_markdown(rows)
+    assert "| 1: +0.500 (1.0), 2: +0.250 (1.0) |" in md
     assert md.count("\n") == 4 and "| fetch | Q3: VLM-PPO above zero-shot |" in md
 
 

@@ -38,14 +38,45 @@ def _episode_returns(group: Group) -> dict[int, float]:
     return {s: float(np.mean(v)) for s, v in played.items()}
 
 
+def _returns_by_run_seed(group: Group) -> dict[int, dict[int, float]]:
+    """Run seed -> (env seed -> return) of a level group's results that have a seed."""
+    out: dict[int, dict[int, float]] = {}
+    for run in group.runs:
+        result = run.result or {}
+        seeds, returns = result.get("seeds"), result.get("returns")
+        if run.seed is None or not isinstance(seeds, list) or not isinstance(returns, list):
+            continue
+        mine = out.setdefault(int(run.seed), {})
+        for s, r in zip(seeds, returns, strict=False):
+            mine[int(s)] = logged_number(r)
+    return out
+
+
+def _each_seed(a: Group, b: Group) -> list[dict[str, Any]]:
+    """The paired difference of each run seed both groups have, on that seed's common
+    episodes: ``[{"seed", "mean_diff", "t", "n"}]`` in seed order."""
+    from vlmagent.stats import pair_by_seed, paired_diff
+
+    ra, rb = _returns_by_run_seed(a), _returns_by_run_seed(b)
+    rows = []
+    for seed in sorted(set(ra) & set(rb)):
+        xa, xb = pair_by_seed(ra[seed], rb[seed])
+        if xa:
+            d = paired_diff(xa, xb)
+            rows.append({"seed": seed, "mean_diff": d.mean_diff, "t": d.t, "n": d.n})
+    return rows
+
+
 def findings(groups: Sequence[Group]) -> list[dict[str, Any]]:
     """The paper's findings per env, each a paired difference on like-for-like episodes.
 
     For each env and claim whose two labels both have results with per-episode returns, the
     episodes both played (same env seeds, so the same evaluation episodes) are paired:
     ``mean_diff`` = mean of (a - b), ``stderr``, ``t``, ``ci95`` and ``n`` as in
-    :mod:`vlmagent.stats`. Labels split by model (``label [model]``) are compared pairwise.
-    Claims without both sides, or with no common episode, are left out.
+    :mod:`vlmagent.stats`; ``each_seed``: the same for each run seed alone (a's and b's
+    results of that seed, on their common episodes). Labels split by model (``label
+    [model]``) are compared pairwise. Claims without both sides, or with no common
+    episode, are left out.
     """
     from vlmagent.stats import pair_by_seed, paired_diff
 
@@ -65,5 +96,6 @@ def findings(groups: Sequence[Group]) -> list[dict[str, Any]]:
                         "env": env, "claim": claim, "a": a.label, "b": b.label,
                         "mean_a": d.mean_a, "mean_b": d.mean_b, "mean_diff": d.mean_diff,
                         "stderr": d.stderr, "t": d.t, "ci95": list(d.ci95), "n": d.n,
+                        "each_seed": _each_seed(a, b),
                     })
     return rows

@@ -42,7 +42,7 @@ def _fmt_t(t: float | None) -> str:
 
 #: Columns of :func:`findings_markdown` (and of the HTML report's findings table).
 FINDINGS_COLUMNS = ("env", "finding", "a", "b", "mean a", "mean b", "a - b", "stderr", "t",
-                    "95% CI", "n")
+                    "95% CI", "n", "each seed: a - b (t)")
 
 
 def findings_cells(row: dict[str, Any]) -> list[str]:
@@ -50,10 +50,13 @@ def findings_cells(row: dict[str, Any]) -> list[str]:
     :func:`~vlmagent.compare.claims.findings` or its JSON-safe copy, where a missing number
     is None)."""
     lo, hi = row["ci95"]
+    seeds = ", ".join(f"{s['seed']}: {_fmt(s['mean_diff'], '+.3f')} ({_fmt_t(s['t'])})"
+                      for s in row.get("each_seed") or [])
     return [
         row["env"], row["claim"], row["a"], row["b"], _fmt(row["mean_a"], ".3f"),
         _fmt(row["mean_b"], ".3f"), _fmt(row["mean_diff"], "+.3f"), _fmt(row["stderr"], ".3f"),
         _fmt_t(row["t"]), f"[{_fmt(lo, '+.3f')}, {_fmt(hi, '+.3f')}]", str(row["n"]),
+        seeds or "-",
     ]
 
 
