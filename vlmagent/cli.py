@@ -424,8 +424,7 @@ def compare(
         typer.Option("--model", "-m", help="Grid: the VLM (hub id or local model directory)."),
     ] = None,
     episodes: Annotated[
-        int, typer.Option("--episodes", help="Grid: evaluation episodes per seed (zero-shot, "
-                          "random and each trained agent's final policy).")
+        int, typer.Option("--episodes", help="Grid: evaluation episodes per agent and seed.")
     ] = 20,
     record: Annotated[
         int, typer.Option("--record", help="Grid: keep this many of each env and "
