@@ -120,6 +120,37 @@ def test_ctrl_c_stops_the_grid_at_the_interrupted_cell(tmp_path, default_sigint)
     assert not (grid / "frozenlake" / "cnn-eval-seed1").exists()
 
 
+@pytest.mark.slow
+def test_a_grid_killed_without_warning_resumes_from_its_periodic_checkpoint(
+        tmp_path, default_sigint) -> None:
+    """SIGKILL (a machine going away) leaves no last checkpoint: the grid's train cells save
+    one every 1/16 of their budget, and the rerun resumes there and ends as a clean run."""
+    from vlmagent import grid
+
+    args = ["--env", "frozenlake", "--agents", "cnn", "--seeds", "1", "--total-steps", "8192",
+            "--image-size", "48", "--episodes", "2", "--json"]
+    killed, clean = tmp_path / "killed", tmp_path / "clean"
+    proc = subprocess.Popen([sys.executable, "-m", "vlmagent", "compare", *args, "--out",
+                             str(killed)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            preexec_fn=default_sigint)
+    (cell,) = grid.plan(killed, ["frozenlake"], ["cnn"], 1)
+    run = cell.path
+    deadline = time.time() + 120
+    while time.time() < deadline and cell.state() == "new":  # until a checkpoint is whole
+        time.sleep(0.05)
+    proc.kill()
+    proc.communicate(timeout=60)
+    assert not (run / "final").exists(), "the run ended before it could be killed"
+    assert cell.state() == "resume"
+    for out in (killed, clean):
+        res = invoke("compare", *args, "--out", out)
+        assert res.exit_code == 0, res.output
+    assert metric_lines(run) == metric_lines(clean / "frozenlake" / "cnn-seed1")
+    # Every 512 steps: after each 1024-step update but the last (that one is the final).
+    saved = sorted(int(p.name.split("-")[1]) for p in (run / "checkpoints").iterdir())
+    assert saved == list(range(1024, 8192, 1024))
+
+
 def test_a_run_another_process_trains_is_left_to_it(tmp_path, monkeypatch) -> None:
     """Two grids on one folder share its cells: a train cell whose run folder's lock is held
     elsewhere is skipped (and its folder kept, also when it has no checkpoint yet), and

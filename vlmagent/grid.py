@@ -84,6 +84,12 @@ class Cell:
         return "done" if has_result(self.path) else "new"
 
 
+CHECKPOINTS_PER_RUN = 16
+"""A grid's train cell saves a resumable checkpoint every 1/16 of its budget (unless
+``ppo_overrides`` sets ``checkpoint_every``), so a grid killed without warning (a machine or
+session going away: no SIGTERM, no last checkpoint) loses at most that much of a cell."""
+
+
 def plan(out: Path, envs: Sequence[str], agents: Sequence[str], seeds: int) -> list[Cell]:
     """The grid's cells, envs outermost; seeds are 1..N (PPO's default seed is 1)."""
     from vlmagent.envs import resolve
@@ -157,7 +163,8 @@ def run_cell(
                 shutil.rmtree(cell.path)
             config = runs.ppo_config(
                 cell.kind, preset,
-                {**(ppo_overrides or {}), "total_steps": total_steps, "seed": cell.seed},
+                {"checkpoint_every": max(1, total_steps // CHECKPOINTS_PER_RUN),
+                 **(ppo_overrides or {}), "total_steps": total_steps, "seed": cell.seed},
             )
             result = runs.start_training(
                 cell.kind,
