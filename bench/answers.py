@@ -11,8 +11,9 @@ the paired difference generate - score with its t.
 
     python bench/answers.py                       # the three envs, 100 episodes each
     python bench/answers.py --env fetch --episodes 200 --set model=DIR
+    python bench/answers.py --pair A.log B.log    # two models' runs, A - B per episode
 
-The last line is one JSON object.
+The last line is one JSON object (with each episode's returns, to pair two models' runs).
 """
 
 from __future__ import annotations
@@ -38,7 +39,12 @@ def main() -> None:
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="a VLMConfig field for both policies (e.g. model=DIR)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
+    parser.add_argument("--pair", nargs=2, metavar=("A", "B"),
+                        help="compare two earlier runs' outputs (same envs, episodes, seed)")
     args = parser.parse_args()
+    if args.pair:
+        pair(*args.pair)
+        return
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     import torch
 
@@ -72,7 +78,8 @@ def main() -> None:
                "score_return": score.mean_return, "generate_return": gen.mean_return,
                "diff": d.mean_diff, "t": d.t, "ci95": list(d.ci95),
                "score_steps_per_s": round(sum(score.lengths) / seconds["score"], 1),
-               "generate_steps_per_s": round(sum(gen.lengths) / seconds["generate"], 1)}
+               "generate_steps_per_s": round(sum(gen.lengths) / seconds["generate"], 1),
+               "score_returns": list(score.returns), "generate_returns": list(gen.returns)}
         rows.append(row)
         print(f"{env}: invalid steps {gen.invalid_share:.1%}; return score {score.mean_return:.3f}"
               f", generate {gen.mean_return:.3f} ({d.mean_diff:+.3f}, t {d.t:.2f}, 95% CI "
@@ -80,6 +87,26 @@ def main() -> None:
               f"{row['score_steps_per_s']}, generate {row['generate_steps_per_s']}", flush=True)
     print(json.dumps({"machine": f"{platform.machine()} {os.cpu_count()} cores",
                       "threads": torch.get_num_threads(), "settings": args.set, "envs": rows}))
+
+
+def pair(a_log: str, b_log: str) -> None:
+    """Model A minus model B, per env and policy, paired on the episodes both played."""
+    from vlmagent.stats import paired_diff
+
+    runs = []
+    for path in (a_log, b_log):
+        with open(path) as f:
+            last = json.loads(f.read().strip().splitlines()[-1])
+        runs.append({r["env"]: r for r in last["envs"]})
+    a, b = runs
+    for env in [e for e in a if e in b]:
+        if "score_returns" not in a[env] or "score_returns" not in b[env]:
+            sys.exit(f"{env}: an output without per-episode returns (rerun it)")
+        for policy in ("score", "generate"):
+            d = paired_diff(a[env][f"{policy}_returns"], b[env][f"{policy}_returns"])
+            print(f"{env} {policy}: A {a[env][f'{policy}_return']:.3f}, B "
+                  f"{b[env][f'{policy}_return']:.3f}, A - B {d.mean_diff:+.3f} (t {d.t:.2f}, "
+                  f"95% CI [{d.ci95[0]:+.3f}, {d.ci95[1]:+.3f}], n {d.n})")
 
 
 if __name__ == "__main__":

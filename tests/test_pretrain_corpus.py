@@ -423,6 +423,27 @@ def test_generate_samples_are_the_generating_prompt_and_a_valid_optimal_answer(c
     assert seen["located"] > 50 and seen["absent"] > 0
 
 
+def test_trap_conclusions_name_the_move_each_adjacent_trap_rules_out(corpus) -> None:
+    weights = {**CorpusConfig().task_weights, "generate": 0.6}
+    config = CorpusConfig(task_weights=weights, trap_conclusions=True,
+                          source_weights={"frozenlake-6x6": 1.0})
+    concluded = 0
+    for s in generate_corpus(400, seed=5, config=config):
+        if s.task != "generate":
+            continue
+        thought = re.fullmatch(r"<think>(.*)</think><answer>(.*)</answer>", s.answer)
+        traps = [w.removeprefix("1 step to my ") for t, w in seen_things(s.description)
+                 if t == "a trap"]
+        said = re.findall(r"A trap is 1 step to my (\w+), so I don't move (\w+)\.",
+                          thought.group(1))
+        assert [a for a, _ in said] == traps and all(a == b for a, b in said)
+        assert thought.group(2) not in {f"move {d}" for d in traps}
+        concluded += len(said)
+    assert concluded > 20
+    # Off by default (bundled model v5's corpus): no sample of the shared corpus concludes.
+    assert not any("I don't move" in s.answer for s in corpus)
+
+
 def test_compare_answers_name_the_object_ahead() -> None:
     weights = {**CorpusConfig().task_weights, "compare": 0.3}  # off by default
     corpus = generate_corpus(1500, seed=5, config=CorpusConfig(task_weights=weights))

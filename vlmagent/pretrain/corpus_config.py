@@ -111,6 +111,10 @@ class CorpusConfig:
     """Probability that a FrozenLake cell is frozen (the env's value)."""
     frozenlake_transform_prob: float = 0.25
     """Chance that a FrozenLake map is rotated/mirrored (so every move is sometimes best)."""
+    trap_conclusions: bool = False
+    """FrozenLake ``generate`` samples: each trap next to the agent is followed by the move it
+    rules out ("A trap is 1 step to my south, so I don't move south."), so the answer
+    that follows the reasoning is one step from it (bundled model v5 was taught without)."""
     value_gamma: float = 0.99
     """The discount of the value targets (PPO's default gamma)."""
     value_rho: float = 0.95

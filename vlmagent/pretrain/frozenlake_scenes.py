@@ -103,6 +103,12 @@ class FrozenLakeScenes:
                        else None),
             )
 
+    def _ruled_out(self, where: str) -> str:
+        """What a trap ``where`` rules out, said after it (with ``trap_conclusions``)."""
+        if not (self.cfg.trap_conclusions and where.startswith("1 step to my ")):
+            return ""
+        return f", so I don't move {where.removeprefix('1 step to my ')}"
+
     def _qa(
         self,
         task: str,
@@ -119,7 +125,7 @@ class FrozenLakeScenes:
             action = FROZENLAKE_ACTIONS[best[int(rng.integers(len(best)))]]
             things = seen_things(description)
             said = [f"The goal is {w}." for t, w in things if t == "the goal"]
-            said += [f"A trap is {w}." for t, w in things if t == "a trap"]
+            said += [f"A trap is {w}{self._ruled_out(w)}." for t, w in things if t == "a trap"]
             return (generation_prompt(description, FROZENLAKE_ACTIONS),
                     generation_answer(" ".join(said), action))
         if task == "closer":
