@@ -87,7 +87,11 @@ def test_the_bundled_model_is_the_pretraining_defaults() -> None:
     from vlmagent.pretrain.train import PretrainConfig
 
     record = json.loads((bundled_model_dir() / "pretrain.json").read_text())
-    config = {k: v for k, v in record["config"].items() if k != "corpus_overrides"}
+    # Recipe fields added after the bundled model was trained, at the value that is its
+    # recipe (what the code did before they existed): the defaults must be these.
+    added_since = {"config": {"decision_weight": 0.0}, "corpus": {"trap_conclusions": False}}
+    config = {**added_since["config"],
+              **{k: v for k, v in record["config"].items() if k != "corpus_overrides"}}
     assert config == {k: v for k, v in dataclasses.asdict(PretrainConfig()).items()
                       if k != "corpus_overrides"}
-    assert record["corpus"] == dataclasses.asdict(CorpusConfig())
+    assert {**added_since["corpus"], **record["corpus"]} == dataclasses.asdict(CorpusConfig())

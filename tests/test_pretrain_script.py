@@ -101,6 +101,56 @@ def test_action_samples_are_scored_as_the_agent_scores_them() -> None:
     assert abs(float(whole) - float(loss)) > 1e-3
 
 
+def test_a_generate_samples_decision_term_scores_its_action_after_its_reasoning() -> None:
+    """``decision_weight``: a generate sample also scores the action inside <answer> given
+    the prompt and its reasoning: the same tokens as the whole answer, only the action's
+    own scored, equal to the full-forward reference path; weight 0 adds nothing."""
+    import re
+
+    import torch
+
+    from vlmagent.models.families import get_family
+    from vlmagent.pretrain.corpus import iter_corpus
+    from vlmagent.pretrain.train import (
+        PretrainConfig,
+        build_processor_and_model,
+        decision_encoding,
+        lm_loss,
+        make_scorers,
+    )
+    from vlmagent.prompts import PromptBuilder
+    from vlmagent.scoring import ActionScorer
+
+    samples = list(iter_corpus(60, seed=3, image_size=32))
+    cfg = PretrainConfig(hidden=32, layers=1, heads=2, intermediate=64, vocab_size=600)
+    processor, model = build_processor_and_model(cfg, [s.prompt + s.answer for s in samples])
+    model.eval()
+    sample = next(s for s in samples if s.task == "generate")
+    head, action = re.fullmatch(r"(.*<answer>)(.*)</answer>", sample.answer).groups()
+    scorer, action_scorer = make_scorers(model, processor)
+    image = sample.image[None]
+    dec = decision_encoding(scorer, image, sample.prompt, sample.answer)
+    whole = scorer.encode(image, [sample.prompt], [sample.answer])
+    assert dec.seqs == whole.seqs
+    own = dec.seqs[0][0][dec.act_start[0][0]:dec.act_end[0][0]]
+    assert processor.tokenizer.decode(own).strip() == action
+    assert decision_encoding(scorer, image, sample.prompt, "move east") is None
+    with torch.no_grad():
+        base = lm_loss(scorer, image, [sample.prompt], [sample.answer], action_scorer)
+        off = lm_loss(scorer, image, [sample.prompt], [sample.answer], action_scorer,
+                      decision_weight=0.0)
+        on = lm_loss(scorer, image, [sample.prompt], [sample.answer], action_scorer,
+                     decision_weight=2.0)
+        family = get_family("idefics")
+        ref = ActionScorer(model, processor, family,
+                           PromptBuilder(processor, family, state_template="{}",
+                                         action_template=head + "{}</answer>"),
+                           mode="full", action_norm="token")
+        ref_ll = float(ref.score(image, [sample.prompt], [action]).log_likelihoods[0, 0])
+    assert float(off) == float(base)
+    assert float(on) == pytest.approx(float(base) - 2.0 * ref_ll, abs=1e-5)
+
+
 @pytest.mark.slow
 def test_a_second_stage_continues_from_a_model_dir(tmp_path) -> None:
     import torch

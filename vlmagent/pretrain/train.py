@@ -92,6 +92,11 @@ class PretrainConfig:
     """Weight of the value head's squared error on the ``action`` samples' value targets
     (:attr:`vlmagent.pretrain.corpus.Sample.value`) in the loss; the head is shipped with
     the model (``value_head.safetensors``). 0: no value head."""
+    decision_weight: float = 0.0
+    """``generate`` samples: the weight of a second term, the answer's action given its
+    reasoning (the action's own tokens, as an ``action`` sample scores them), beside the
+    whole answer's token mean, where the one deciding token weighs 1/20 (bundled model v5:
+    0, without)."""
     corpus_overrides: dict[str, Any] = field(default_factory=dict)
     """Fields of :class:`vlmagent.pretrain.corpus.CorpusConfig` to change."""
     init: str = ""
@@ -203,6 +208,7 @@ def lm_loss(
     values: np.ndarray | None = None,
     value_coef: float = 1.0,
     parts: dict[str, float] | None = None,
+    decision_weight: float = 0.0,
 ) -> Any:
     """Mean over samples of the answer's mean token NLL (the scorer does the forward),
     plus ``value_coef`` times the value head's mean squared error on the samples that have
@@ -213,20 +219,31 @@ def lm_loss(
     action's own tokens are scored (Eq. 1's terms). Otherwise the ~15 template tokens,
     trivial to predict, would dilute the one decision that matters in the token mean. The
     value head reads the state prompt's last token of the same forward, as the agent's does.
+    With ``decision_weight``, a ``generate`` sample adds that weight times its action's mean
+    token NLL given the prompt and its reasoning (:func:`decision_encoding`), to the sum
+    that is divided by the number of samples.
     ``parts``, when given, receives the two terms (``lm``, ``value``).
     """
     from vlmagent.pretrain.corpus import parse_action_answer
     from vlmagent.scoring import merge_encoded
 
-    encs = []
+    encs, decisions = [], []
     for i in range(len(prompts)):
         action = parse_action_answer(answers[i]) if action_scorer is not None else None
         if action is None:
             encs.append(scorer.encode(images[i:i + 1], [prompts[i]], [answers[i]]))
         else:
             encs.append(action_scorer.encode(images[i:i + 1], [prompts[i]], [action]))
-    out = scorer.score_encoded(merge_encoded(encs))  # (B, 1), token-normalised
-    loss = -out.log_likelihoods.float().mean()
+        if decision_weight > 0 and action is None:
+            enc = decision_encoding(scorer, images[i:i + 1], prompts[i], answers[i])
+            if enc is not None:
+                decisions.append(enc)
+    n = len(encs)
+    out = scorer.score_encoded(merge_encoded(encs + decisions))  # (B, 1), token-normalised
+    ll = out.log_likelihoods.float()[:, 0]
+    loss = -ll[:n].mean()
+    if decisions:
+        loss = loss - decision_weight * ll[n:].sum() / n
     if parts is not None:
         parts["lm"] = float(loss.detach())
     if value_head is not None and values is not None:
@@ -235,11 +252,32 @@ def lm_loss(
         target = torch.as_tensor(values, dtype=torch.float32, device=out.value_hidden.device)
         keep = ~torch.isnan(target)
         if keep.any():
-            mse = ((value_head(out.value_hidden[keep]) - target[keep]) ** 2).mean()
+            mse = ((value_head(out.value_hidden[:n][keep]) - target[keep]) ** 2).mean()
             loss = loss + value_coef * mse
             if parts is not None:
                 parts["value"] = float(mse.detach())
     return loss
+
+
+def decision_encoding(scorer: Any, images: np.ndarray, prompt: str, answer: str) -> Any:
+    """A ``generate`` sample's answer encoded as an action after its reasoning: the whole
+    answer is the assistant text (the same tokens as ``scorer.encode`` of it), but only the
+    action inside ``<answer>`` is scored; None for an answer of another format."""
+    import re
+
+    from vlmagent.answers import ANSWER_CLOSE, ANSWER_OPEN, THINK_CLOSE, THINK_OPEN
+    from vlmagent.prompts import PromptBuilder
+    from vlmagent.scoring import PromptEncoder
+
+    m = re.fullmatch(rf"({re.escape(THINK_OPEN)}.*{re.escape(THINK_CLOSE + ANSWER_OPEN)})"
+                     rf"(.+){re.escape(ANSWER_CLOSE)}", answer, re.S)
+    if m is None:
+        return None
+    template = m.group(1).replace("{", "{{").replace("}", "}}") + "{}" + ANSWER_CLOSE
+    builder = PromptBuilder(scorer.processor, scorer.family, state_template="{}",
+                            action_template=template)
+    encoder = PromptEncoder(scorer.processor, scorer.family, builder, scorer.cross_attention)
+    return encoder.encode(images, [prompt], [m.group(2)])
 
 
 def pretrain(
@@ -362,7 +400,7 @@ def _train_steps(cfg: PretrainConfig, model: Any, opt: Any, lr_at: Callable[[int
         parts: dict[str, float] = {}
         loss = lm_loss(scorer, data.images[idx], [data.prompts[i] for i in idx],
                        [data.answers[i] for i in idx], action_scorer, value_head,
-                       data.values[idx], cfg.value_coef, parts)
+                       data.values[idx], cfg.value_coef, parts, cfg.decision_weight)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
