@@ -24,3 +24,5 @@ for M in $D $C; do
     python bench/reasoning.py --env frozenlake --episodes 20 --set model=$M/model --threads 1 \
         > $D/reasoning-$(basename $M).log
 done
+python bench/answers.py --env fetch --env gotoredballgrey --episodes 100 --set model=$D/model \
+    --threads 1 > $D/answers-minigrid.log
