@@ -30,38 +30,51 @@ import time
 ENVS = ("frozenlake", "fetch", "gotoredballgrey")
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def policy_args(parser: argparse.ArgumentParser, episodes: int) -> None:
+    """The options of a bench that plays both policies (also bench/reasoning.py's)."""
     parser.add_argument("--env", action="append", help="env (repeatable; default: all three)")
-    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--episodes", type=int, default=episodes)
     parser.add_argument("--seed", type=int, default=0, help="evaluation seed")
-    parser.add_argument("--max-new-tokens", type=int, default=64)
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="a VLMConfig field for both policies (e.g. model=DIR)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
+
+
+def vlm_options(args: argparse.Namespace) -> dict:
+    """The hub offline, torch's threads set, and the ``--set`` fields (a bad one: one line)."""
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    import torch
+
+    from vlmagent.agents.config import VLMConfig
+    from vlmagent.errors import VlmAgentError
+    from vlmagent.settings import assignments
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    try:
+        (opts,) = assignments(args.set, VLMConfig)
+    except VlmAgentError as err:
+        sys.exit(str(err))
+    return opts
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    policy_args(parser, episodes=100)
+    parser.add_argument("--max-new-tokens", type=int, default=64)
     parser.add_argument("--pair", nargs=2, metavar=("A", "B"),
                         help="compare two earlier runs' outputs (same envs, episodes, seed)")
     args = parser.parse_args()
     if args.pair:
         pair(*args.pair)
         return
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    opts = vlm_options(args)
     import torch
 
     from vlmagent.agents import make_agent
-    from vlmagent.agents.config import VLMConfig
-    from vlmagent.errors import VlmAgentError
     from vlmagent.evaluate import evaluate
     from vlmagent.stats import paired_diff
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    try:
-        from vlmagent.settings import assignments
-
-        (opts,) = assignments(args.set, VLMConfig)
-    except VlmAgentError as err:
-        sys.exit(str(err))
     rows = []
     for env in args.env or ENVS:
         stats, seconds = {}, {}

@@ -30,11 +30,8 @@ import io
 import json
 import os
 import platform
-import sys
 
 import numpy as np
-
-ENVS = ("frozenlake", "fetch", "gotoredballgrey")
 
 
 def states_of(agent, env_name: str, episodes: int, seed: int
@@ -102,32 +99,19 @@ def answer_probs(gen, obs: dict, thought: str, names) -> np.ndarray:
 
 
 def main() -> None:
+    from answers import policy_args, vlm_options
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--env", action="append", help="env (repeatable; default: all three)")
-    parser.add_argument("--episodes", type=int, default=20)
-    parser.add_argument("--seed", type=int, default=0, help="evaluation seed")
-    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                        help="a VLMConfig field for both policies (e.g. model=DIR)")
-    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
+    policy_args(parser, episodes=20)
     args = parser.parse_args()
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    opts = vlm_options(args)
     import torch
 
     from vlmagent.agents import make_agent
-    from vlmagent.agents.config import VLMConfig
     from vlmagent.answers import THINK_CLOSE, THINK_OPEN
-    from vlmagent.errors import VlmAgentError
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    try:
-        from vlmagent.settings import assignments
-
-        (opts,) = assignments(args.set, VLMConfig)
-    except VlmAgentError as err:
-        sys.exit(str(err))
     rows = []
-    for env in args.env or ENVS:
+    for env in args.env or ("frozenlake", "fetch", "gotoredballgrey"):
         score = make_agent("vlm", env=env, **{**opts, "policy": "score"})
         gen = make_agent("vlm", env=env, **{**opts, "policy": "generate"})
         tok, names = gen.scorer.tokenizer, list(gen.action_names)
