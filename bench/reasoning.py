@@ -70,12 +70,9 @@ def true_reasoning(env_name: str, description: str) -> str | None:
     """What the corpus's ``generate`` sample would think (FrozenLake only)."""
     if env_name != "frozenlake":
         return None
-    from vlmagent.pretrain.scene_text import seen_things
+    from vlmagent.pretrain.frozenlake_scenes import reasoning
 
-    things = seen_things(description)
-    said = [f"The goal is {w}." for t, w in things if t == "the goal"]
-    said += [f"A trap is {w}." for t, w in things if t == "a trap"]
-    return " ".join(said)
+    return reasoning(description)
 
 
 def answer_probs(gen, obs: dict, thought: str, names) -> np.ndarray:
@@ -141,10 +138,9 @@ def main() -> None:
                     p["true"].append(float(q[best].sum()))
                     if traps:
                         p["true_trap"].append(float(q[traps].sum()))
-        row = {"env": env, "states": len(p["score"]),
+        row = {"env": env, "states": len(p["score"]), "trap_states": len(p["score_trap"]),
                **{k: (round(float(np.mean(v)), 3) if v else None) for k, v in p.items()}}
         rows.append(row)
-        row["trap_states"] = len(p["score_trap"])
         print(f"{env}: {row['states']} states; P(optimal) scoring {row['score']}, answer after "
               f"its own reasoning {row['own']}, after the corpus's reasoning {row['true']}; "
               f"written answer valid and optimal {row['sampled']}", flush=True)

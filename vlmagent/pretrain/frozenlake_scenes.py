@@ -103,12 +103,6 @@ class FrozenLakeScenes:
                        else None),
             )
 
-    def _ruled_out(self, where: str) -> str:
-        """What a trap ``where`` rules out, said after it (with ``trap_conclusions``)."""
-        if not (self.cfg.trap_conclusions and where.startswith("1 step to my ")):
-            return ""
-        return f", so I don't move {where.removeprefix('1 step to my ')}"
-
     def _qa(
         self,
         task: str,
@@ -123,11 +117,9 @@ class FrozenLakeScenes:
             return DEFAULT_STATE_TEMPLATE.format(description), action_answer(action)
         if task == "generate":
             action = FROZENLAKE_ACTIONS[best[int(rng.integers(len(best)))]]
-            things = seen_things(description)
-            said = [f"The goal is {w}." for t, w in things if t == "the goal"]
-            said += [f"A trap is {w}{self._ruled_out(w)}." for t, w in things if t == "a trap"]
             return (generation_prompt(description, FROZENLAKE_ACTIONS),
-                    generation_answer(" ".join(said), action))
+                    generation_answer(reasoning(description, self.cfg.trap_conclusions),
+                                      action))
         if task == "closer":
             action = FROZENLAKE_ACTIONS[best[int(rng.integers(len(best)))]]
             q = "Which move brings me closer to the goal?"
@@ -154,6 +146,20 @@ class FrozenLakeScenes:
                 q = f"Is there a {kind} 1 step to my {d}?"
                 a = yes_no(kind, f"1 step to my {d}", f"a {kind}" in here)
         return with_text(description, q, rng, p), a
+
+
+def reasoning(description: str, trap_conclusions: bool = False) -> str:
+    """What a FrozenLake ``generate`` sample thinks: where the goal is, each trap next to
+    the agent (with ``trap_conclusions``, and the move it rules out)."""
+    things = seen_things(description)
+    goals = [f"The goal is {w}." for t, w in things if t == "the goal"]
+    traps = []
+    for thing, where in things:
+        if thing == "a trap":
+            near = trap_conclusions and where.startswith("1 step to my ")
+            ruled_out = f", so I don't move {where.removeprefix('1 step to my ')}" if near else ""
+            traps.append(f"A trap is {where}{ruled_out}.")
+    return " ".join(goals + traps)
 
 
 def _dihedral(rows: list[str], k: int) -> list[str]:
