@@ -10,14 +10,19 @@ episodes per env, its actions sampled), for each state:
   then each of the env's answers ``<answer>ACTION</answer>`` is teacher-forced after that
   reasoning, and the probability of an optimal one among them is read (the answer's
   distribution given the reasoning, restricted to valid answers);
-- ``true`` (FrozenLake): the same after the reasoning the corpus would write for the state
-  (where the goal is, the traps next to the agent), so a gap between ``own`` and ``true`` is
+- ``true``: the same after the reasoning the corpus would write for the state (FrozenLake:
+  where the goal is, the traps next to the agent; MiniGrid: where the nearest asked-for
+  object is, and that an object ahead is not it), so a gap between ``own`` and ``true`` is
   the reasoning's, a gap between ``true`` and ``score`` the answer's;
 - ``sampled``: the share of states where the written answer itself was valid and optimal;
-- ``*_trap`` (FrozenLake, the states next to a trap): the same probabilities of a move into
-  a trap, the one mistake that ends an episode.
+- ``said``: the share of states where the written reasoning is the corpus's, word for word;
+- ``*_fatal`` (the states where one action ends the episode without reward: FrozenLake next
+  to a trap, Fetch facing an object the mission does not ask for): the same probabilities of
+  that action.
 
     python bench/reasoning.py --env frozenlake --episodes 20 --set model=DIR
+
+(Before 2026-12-25 the ``*_fatal`` keys were ``*_trap``, FrozenLake's only.)
 
 The last line is one JSON object.
 """
@@ -30,19 +35,22 @@ import io
 import json
 import os
 import platform
+import re
 
 import numpy as np
 
 
-def states_of(agent, env_name: str, episodes: int, seed: int
-              ) -> list[tuple[dict, list[int], list[int]]]:
-    """(observation, optimal actions, moves into a trap) of every step of the scoring
-    policy's episodes (the trap moves: FrozenLake's; none elsewhere)."""
+def states_of(agent, env_name: str, episodes: int, seed: int, style: str = "target_first"
+              ) -> list[tuple[dict, list[int], list[int], str]]:
+    """(observation, optimal actions, fatal actions, the corpus's reasoning) of every step of
+    the scoring policy's episodes. Fatal: the one move that ends the episode without reward
+    (FrozenLake: into an adjacent trap; Fetch: ``pick up`` facing an object the mission does
+    not ask for), as :func:`anatomy._labels` finds them."""
     import torch
+    from anatomy import _labels
 
     from vlmagent.envs import make_env
     from vlmagent.evaluate import eval_seeds
-    from vlmagent.pretrain.oracle import best_actions, frozenlake_trap_moves
 
     env = make_env(env_name)
     out = []
@@ -52,12 +60,11 @@ def states_of(agent, env_name: str, episodes: int, seed: int
             obs, _ = env.reset(seed=s)
         done = False
         while not done:
-            best, u = best_actions(env), env.unwrapped
-            traps = (frozenlake_trap_moves(u.desc, *divmod(int(u.s), u.desc.shape[1]))
-                     if hasattr(u, "desc") else [])
-            if best:
-                out.append(({"image": np.asarray(obs["image"]), "text": str(obs["text"])}, best,
-                            traps))
+            lab = _labels(env)
+            if lab["best"]:
+                text = str(obs["text"])
+                out.append(({"image": np.asarray(obs["image"]), "text": text}, lab["best"],
+                            lab["fatal"], true_reasoning(env, text, style)))
             probs = agent.action_probs({"image": obs["image"][None], "text": [obs["text"]]})
             action = int(torch.multinomial(probs[0], 1, generator=rng))
             obs, _, terminated, truncated, _ = env.step(action)
@@ -66,13 +73,39 @@ def states_of(agent, env_name: str, episodes: int, seed: int
     return out
 
 
-def true_reasoning(env_name: str, description: str) -> str | None:
-    """What the corpus's ``generate`` sample would think (FrozenLake only)."""
-    if env_name != "frozenlake":
-        return None
-    from vlmagent.pretrain.frozenlake_scenes import reasoning
+def corpus_style(model: str | None) -> str:
+    """The MiniGrid reasoning style a model was pretrained with (its ``pretrain.json``; a
+    model without one: the default)."""
+    from vlmagent.models.loading import resolve_model_path
 
-    return reasoning(description)
+    record = os.path.join(resolve_model_path(model), "pretrain.json")
+    if not os.path.isfile(record):
+        return "target_first"
+    with open(record) as f:
+        return json.load(f)["corpus"].get("minigrid_reasoning", "target_first")
+
+
+def true_reasoning(env, description: str, style: str = "target_first") -> str:
+    """What the corpus's ``generate`` sample would think in this state: FrozenLake's
+    (:func:`frozenlake_scenes.reasoning`) or MiniGrid's (where the nearest asked-for object
+    is, and an object ahead that is not it, in ``style``; the same function as the
+    corpus's)."""
+    u = env.unwrapped
+    if hasattr(u, "desc"):
+        from vlmagent.pretrain.frozenlake_scenes import reasoning
+
+        return reasoning(description)
+    from vlmagent.pretrain.minigrid_scenes import _target_reasoning
+    from vlmagent.pretrain.oracle import env_task, front_pos
+
+    _, targets = env_task(u)
+    if hasattr(u, "targetType"):  # Fetch's missions are phrased many ways: its target
+        phrase = f"a {u.targetColor} {u.targetType}"
+    else:
+        m = re.match(r"^(?:go to|pick up|get to) (.+)$", u.mission)
+        phrase = m.group(1) if m else None
+    ahead = front_pos(int(u.agent_pos[0]), int(u.agent_pos[1]), int(u.agent_dir))
+    return _target_reasoning(description, phrase, ahead in set(map(tuple, targets)), style)
 
 
 def answer_probs(gen, obs: dict, thought: str, names) -> np.ndarray:
@@ -107,47 +140,53 @@ def main() -> None:
     from vlmagent.agents import make_agent
     from vlmagent.answers import THINK_CLOSE, THINK_OPEN
 
-    rows = []
+    rows, style = [], corpus_style(opts.get("model"))
     for env in args.env or ("frozenlake", "fetch", "gotoredballgrey"):
         score = make_agent("vlm", env=env, **{**opts, "policy": "score"})
         gen = make_agent("vlm", env=env, **{**opts, "policy": "generate"})
         tok, names = gen.scorer.tokenizer, list(gen.action_names)
-        p = {k: [] for k in ("score", "own", "true", "sampled",
-                             "score_trap", "own_trap", "true_trap", "sampled_trap")}
+        p = {k: [] for k in ("score", "own", "true", "sampled", "said", "score_fatal",
+                             "own_fatal", "true_fatal", "sampled_fatal", "said_fatal")}
         with torch.no_grad():
-            for obs, best, traps in states_of(score, env, args.episodes, args.seed):
+            for obs, best, fatal, truth in states_of(score, env, args.episodes, args.seed,
+                                                     style):
                 batch = {"image": obs["image"][None], "text": [obs["text"]]}
                 probs = score.action_probs(batch)[0]
                 p["score"].append(float(probs[best].sum()))
                 (sample,), _ = gen.generate(batch, [torch.Generator().manual_seed(
                     len(p["score"]))])
                 p["sampled"].append(float(sample.parsed.valid and sample.action in best))
-                if traps:  # the states where one move ends the episode
-                    p["score_trap"].append(float(probs[traps].sum()))
-                    p["sampled_trap"].append(float(sample.action in traps))
+                if fatal:  # the states where one action ends the episode
+                    p["score_fatal"].append(float(probs[fatal].sum()))
+                    p["sampled_fatal"].append(float(sample.action in fatal))
                 written = tok.decode(list(sample.tokens))
                 if THINK_CLOSE in written:  # else it wrote no reasoning to answer after
-                    q = answer_probs(gen, obs, written.split(THINK_CLOSE)[0], names)
+                    thought = written.split(THINK_CLOSE)[0]
+                    said = float(thought.split(THINK_OPEN)[-1].strip() == truth.strip())
+                    p["said"].append(said)
+                    q = answer_probs(gen, obs, thought, names)
                     p["own"].append(float(q[best].sum()))
-                    if traps:
-                        p["own_trap"].append(float(q[traps].sum()))
-                truth = true_reasoning(env, obs["text"])
-                if truth is not None:
-                    lead = written.split(THINK_OPEN)[0] if THINK_OPEN in written else " "
-                    q = answer_probs(gen, obs, f"{lead}{THINK_OPEN}{truth}", names)
-                    p["true"].append(float(q[best].sum()))
-                    if traps:
-                        p["true_trap"].append(float(q[traps].sum()))
-        row = {"env": env, "states": len(p["score"]), "trap_states": len(p["score_trap"]),
+                    if fatal:
+                        p["own_fatal"].append(float(q[fatal].sum()))
+                        p["said_fatal"].append(said)
+                lead = written.split(THINK_OPEN)[0] if THINK_OPEN in written else " "
+                q = answer_probs(gen, obs, f"{lead}{THINK_OPEN}{truth}", names)
+                p["true"].append(float(q[best].sum()))
+                if fatal:
+                    p["true_fatal"].append(float(q[fatal].sum()))
+        row = {"env": env, "states": len(p["score"]), "fatal_states": len(p["score_fatal"]),
                **{k: (round(float(np.mean(v)), 3) if v else None) for k, v in p.items()}}
         rows.append(row)
         print(f"{env}: {row['states']} states; P(optimal) scoring {row['score']}, answer after "
               f"its own reasoning {row['own']}, after the corpus's reasoning {row['true']}; "
-              f"written answer valid and optimal {row['sampled']}", flush=True)
-        if p["score_trap"]:
-            print(f"{env}: {row['trap_states']} states next to a trap; P(a move into it) scoring "
-                  f"{row['score_trap']}, answer after its own reasoning {row['own_trap']}, after "
-                  f"the corpus's {row['true_trap']}; written {row['sampled_trap']}", flush=True)
+              f"written answer valid and optimal {row['sampled']}; reasoning the corpus's "
+              f"{row['said']}", flush=True)
+        if p["score_fatal"]:
+            where = "next to a trap" if env == "frozenlake" else "facing a wrong object"
+            print(f"{env}: {row['fatal_states']} states {where}; P(the fatal action) scoring "
+                  f"{row['score_fatal']}, answer after its own reasoning {row['own_fatal']}, after "
+                  f"the corpus's {row['true_fatal']}; written {row['sampled_fatal']}; "
+                  f"reasoning the corpus's {row['said_fatal']}", flush=True)
     print(json.dumps({"machine": f"{platform.machine()} {os.cpu_count()} cores",
                       "threads": torch.get_num_threads(), "settings": args.set, "envs": rows}))
 

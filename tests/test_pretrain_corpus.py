@@ -504,3 +504,41 @@ def test_oracle_distance_counts_down_along_the_oracles_path(env_name: str) -> No
         assert d == 1 and r > 0
         solved += 1
     assert solved >= 6
+
+
+def test_minigrid_reasoning_styles_say_the_same_facts_in_their_own_order_and_words() -> None:
+    weights = {**CorpusConfig().task_weights, "generate": 0.6}
+    sources = {s: w for s, w in DEFAULT_SOURCE_WEIGHTS.items() if not s.startswith("frozen")}
+
+    def thoughts(style: str) -> list[tuple[str, list[str]]]:
+        config = CorpusConfig(task_weights=weights, source_weights=sources,
+                              minigrid_reasoning=style)
+        out = []
+        for s in generate_corpus(300, seed=4, config=config):
+            if s.task == "generate":
+                m = re.fullmatch(r"<think>(.*)</think><answer>(.*)</answer>", s.answer)
+                out.append((s.description, re.findall(r"[^.]+\.", m.group(1))))
+        return out
+
+    base, ahead_first, quoted = (thoughts(s) for s in ("target_first", "ahead_first", "quoted"))
+    assert len(base) > 50 and [d for d, _ in base] == [d for d, _ in quoted]
+    swapped = quotes = 0
+    for (desc, said), (_, first), (_, quote) in zip(base, ahead_first, quoted, strict=True):
+        said, first, quote = ([x.strip() for x in t] for t in (said, first, quote))
+        # ahead_first: the same sentences, the object ahead's comparison first.
+        assert sorted(first) == sorted(said)
+        if len(said) == 2:  # where the asked-for object is; the object ahead, not it
+            assert first == [said[1], said[0]]
+            swapped += 1
+        # quoted: the asked-for object's sentence is its description line, word for word.
+        m = re.fullmatch(r"The (.+?) is (.+)\.", said[0])
+        if m is None:
+            assert quote == said
+            continue
+        line = re.fullmatch(r"I see (.+)\.", quote[0]).group(1)
+        assert f"- {line}" in desc.splitlines() and line.endswith(f"{m.group(1)} {m.group(2)}")
+        assert quote[1:] == said[1:]
+        quotes += 1
+    assert swapped > 5 and quotes > 20
+    with pytest.raises(VlmAgentError, match="minigrid_reasoning"):
+        generate_corpus(1, seed=0, config=CorpusConfig(minigrid_reasoning="backwards"))

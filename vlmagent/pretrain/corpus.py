@@ -157,6 +157,11 @@ def _check_config(cfg: CorpusConfig, image_size: int) -> None:
         cfg.facing_prob + cfg.facing_target_prob > 1
     ):
         raise VlmAgentError("facing probabilities must be non-negative and sum to at most 1")
+    from vlmagent.pretrain.minigrid_scenes import REASONING_STYLES
+
+    if cfg.minigrid_reasoning not in REASONING_STYLES:
+        raise VlmAgentError(f"minigrid_reasoning {cfg.minigrid_reasoning!r}: choose one of "
+                            f"{', '.join(REASONING_STYLES)}")
     if cfg.poses_per_scene < 1:
         raise VlmAgentError(f"poses per scene must be at least 1, not {cfg.poses_per_scene}")
 

@@ -115,6 +115,13 @@ class CorpusConfig:
     """FrozenLake ``generate`` samples: each trap next to the agent is followed by the move it
     rules out ("A trap is 1 step to my south, so I don't move south."), so the answer
     that follows the reasoning is one step from it (bundled model v5 was taught without)."""
+    minigrid_reasoning: str = "target_first"
+    """How MiniGrid ``generate`` samples think (see
+    :data:`vlmagent.pretrain.minigrid_scenes.REASONING_STYLES`): ``target_first`` (bundled
+    model v5: where the asked-for object is, then an object ahead that is not it),
+    ``ahead_first`` (the object ahead compared with the mission first, then where the
+    asked-for one is), ``quoted`` (the asked-for object's line of the description quoted
+    word for word: "I see a green key 5 steps ahead of me to the right.")."""
     value_gamma: float = 0.99
     """The discount of the value targets (PPO's default gamma)."""
     value_rho: float = 0.95

@@ -192,7 +192,8 @@ class MiniGridScenes:
             return DEFAULT_STATE_TEMPLATE.format(description), action_answer(action)
         if task == "generate":
             action = MACRO_NAMES[best[int(rng.integers(len(best)))]]
-            reasoning = _target_reasoning(description, target_phrase, ahead_is_target)
+            reasoning = _target_reasoning(description, target_phrase, ahead_is_target,
+                                          self.cfg.minigrid_reasoning)
             return (generation_prompt(description, MACRO_NAMES),
                     generation_answer(reasoning, action))
         if task == "compare":
@@ -254,21 +255,31 @@ def _matches(thing: str, target_phrase: str) -> bool:
     return all(w in thing.split() for w in want)
 
 
-def _target_reasoning(description: str, target_phrase: str | None, ahead_is_target: bool
-                      ) -> str:
+#: The ways a MiniGrid ``generate`` sample may think (:attr:`CorpusConfig.minigrid_reasoning`).
+REASONING_STYLES = ("target_first", "ahead_first", "quoted")
+
+
+def _target_reasoning(description: str, target_phrase: str | None, ahead_is_target: bool,
+                      style: str = "target_first") -> str:
     """What a ``generate`` sample thinks on MiniGrid: where the nearest object the mission
-    asks for is (or that none is in sight), and an object ahead that is not it."""
+    asks for is (or that none is in sight), and an object ahead that is not it; in the order
+    and words of ``style`` (one of :data:`REASONING_STYLES`)."""
     if not target_phrase:
         return "I look for my goal."
     things = seen_things(description)
     wanted = definite(target_phrase)
     near = next(((t, w) for t, w in things if _matches(t, target_phrase)), None)
-    said = (f"{cap(definite(near[0]))} is {near[1]}." if near is not None
-            else f"I don't see {wanted}.")
+    if near is None:
+        where = f"I don't see {wanted}."
+    elif style == "quoted":  # the description's own line, so writing it is copying it
+        where = f"I see {near[0]} {near[1]}."
+    else:
+        where = f"{cap(definite(near[0]))} is {near[1]}."
     ahead = _object_ahead(description)
-    if ahead is not None and not ahead_is_target:
-        said += f" {cap(ahead)} is {_AHEAD}, not {wanted}."
-    return said
+    if ahead is None or ahead_is_target:
+        return where
+    not_it = f"{cap(ahead)} is {_AHEAD}, not {wanted}."
+    return f"{not_it} {where}" if style == "ahead_first" else f"{where} {not_it}"
 
 
 def _compare_answer(description: str, target_phrase: str | None, ahead_is_target: bool
