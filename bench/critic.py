@@ -31,11 +31,15 @@ state prompt (``r2_attention``: does the information sit in other tokens than th
 ``--tune STEPS`` the value path trained end to end on the training states (``r2_tuned``:
 LoRA on the top two layers and the value head, the input not detached; can the trunk learn
 to carry it?), both early-stopped on training states and scored on the held-out ones.
+``--tune STEPS --tune-corpus SAMPLES`` trains that value path on the pretraining corpus's
+states and value targets instead (``r2_corpus_tuned``, ``corpus_tuned_head_corr``): what a
+critic pretrained with the model would know of an env it never saw.
 
     python bench/critic.py --env fetch
     python bench/critic.py --env frozenlake --envs 8 --steps 128
     python bench/critic.py --env fetch --target distance --attention --tune 2000
     python bench/critic.py --env gotoredballgrey --target distance --episodes 128
+    python bench/critic.py --env fetch --target distance --tune 3000 --tune-corpus 20000
 
 The last line is one JSON object.
 """
@@ -248,53 +252,118 @@ def attention_r2(seqs: list, y: np.ndarray, train: np.ndarray, seed: int = 0,
     return r2(test_i)
 
 
-def tuned_r2(env: str, model: str, opts: dict, obs: dict, y: np.ndarray, train: np.ndarray,
-             steps: int, seed: int = 0) -> tuple[float, float]:
-    """(held-out R^2, R^2 on the early-stopping states) of the value path trained end to end
-    on the training states: a fresh agent whose LoRA adapters on the top two layers and
-    value head learn the target (the value input NOT detached, as the default preset does),
-    Adam lr 1e-3, batches of 32, ``steps`` steps, the step with the best R^2 on the last
-    quarter of the training states kept. Can the trunk learn to read the state where its
-    frozen features do not?"""
-    import torch
-
+def value_path_agent(env: str, model: str, opts: dict, seed: int):
+    """A fresh agent whose value path can be trained end to end: LoRA adapters on the top
+    two layers and the value head, the value input NOT detached (as the default preset)."""
     from vlmagent.agents import make_agent
 
-    agent = make_agent("vlm", env=env, **{"model": model, **opts, "lora_layers": 2,
-                                          "detach_value": False, "policy_head": False,
-                                          "seed": seed})
-    idx = np.nonzero(train)[0]
-    fit_i, val_i, test_i = idx[:len(idx) * 3 // 4], idx[len(idx) * 3 // 4:], np.nonzero(~train)[0]
-    mu, sd = y[fit_i].mean(), y[fit_i].std() + 1e-12
-    yt = torch.tensor((y - mu) / sd, dtype=torch.float32)
+    return make_agent("vlm", env=env, **{"model": model, **opts, "lora_layers": 2,
+                                         "detach_value": False, "policy_head": False,
+                                         "seed": seed})
 
-    def batch(ii: np.ndarray) -> dict:
-        return {"image": obs["image"][ii], "text": [obs["text"][j] for j in ii]}
 
-    def r2(ii: np.ndarray) -> float:
-        agent.train(False)
-        with torch.no_grad():
-            p = torch.cat([agent.policy(batch(ii[j:j + 64]))[1] for j in range(0, len(ii), 64)])
-        agent.train(True)
-        p = p.double().numpy() * sd + mu
-        return 1.0 - float(((p - y[ii]) ** 2).mean() / max(y[ii].var(), 1e-12))
+def values_of(agent, obs: dict, ii: np.ndarray) -> np.ndarray:
+    """The value head's predictions on the states ``ii`` of ``obs`` (eval mode, no grad)."""
+    import torch
 
+    agent.train(False)
+    with torch.no_grad():
+        p = torch.cat([agent.policy({"image": obs["image"][ii[j:j + 64]],
+                                     "text": [obs["text"][k] for k in ii[j:j + 64]]})[1]
+                       for j in range(0, len(ii), 64)])
+    agent.train(True)
+    return p.double().numpy()
+
+
+def fit_value_path(agent, obs: dict, y: np.ndarray, fit_i: np.ndarray, steps: int, seed: int,
+                   check=None) -> None:
+    """Adam lr 1e-3, batches of 32 of the states ``fit_i``, squared error to ``y``
+    (standardised by the caller); ``check(step)`` every 200 steps."""
+    import torch
+
+    yt = torch.tensor(y, dtype=torch.float32)
     params = [p for group in agent.trainable_groups().values() for p in group]
     opt = torch.optim.Adam(params, lr=1e-3)
     rng = np.random.default_rng(seed)
-    best, best_test = -np.inf, float("nan")
     agent.train(True)
     with torch.enable_grad():
         for step in range(1, steps + 1):
             b = rng.choice(fit_i, 32, replace=False)
             opt.zero_grad()
-            ((agent.policy(batch(b))[1] - yt[b]) ** 2).mean().backward()
+            batch = {"image": obs["image"][b], "text": [obs["text"][j] for j in b]}
+            ((agent.policy(batch)[1] - yt[b]) ** 2).mean().backward()
             opt.step()
-            if step % 200 == 0 and (v := r2(val_i)) > best:
-                best, best_test = v, r2(test_i)
-                print(f"{env}: tuned value path, step {step}: early-stopping R^2 {v:+.3f}, "
-                      f"held-out {best_test:+.3f}", flush=True)
-    return best_test, float(best)
+            if check is not None and step % 200 == 0:
+                check(step)
+
+
+def tuned_r2(env: str, model: str, opts: dict, obs: dict, y: np.ndarray, train: np.ndarray,
+             steps: int, seed: int = 0) -> tuple[float, float]:
+    """(held-out R^2, R^2 on the early-stopping states) of the value path
+    (:func:`value_path_agent`) trained end to end on the training states for ``steps``
+    steps (:func:`fit_value_path`), the step with the best R^2 on the last quarter of the
+    training states kept. Can the trunk learn to read the state where its frozen features
+    do not?"""
+    agent = value_path_agent(env, model, opts, seed)
+    idx = np.nonzero(train)[0]
+    fit_i, val_i, test_i = idx[:len(idx) * 3 // 4], idx[len(idx) * 3 // 4:], np.nonzero(~train)[0]
+    mu, sd = y[fit_i].mean(), y[fit_i].std() + 1e-12
+
+    def r2(ii: np.ndarray) -> float:
+        p = values_of(agent, obs, ii) * sd + mu
+        return 1.0 - float(((p - y[ii]) ** 2).mean() / max(y[ii].var(), 1e-12))
+
+    best = {"val": -np.inf, "test": float("nan")}
+
+    def check(step: int) -> None:
+        if (v := r2(val_i)) > best["val"]:
+            best.update(val=v, test=r2(test_i))
+            print(f"{env}: tuned value path, step {step}: early-stopping R^2 {v:+.3f}, "
+                  f"held-out {best['test']:+.3f}", flush=True)
+
+    fit_value_path(agent, obs, (y - mu) / sd, fit_i, steps, seed, check)
+    return best["test"], float(best["val"])
+
+
+def corpus_tuned(env: str, model: str, opts: dict, obs: dict, y: np.ndarray,
+                 train: np.ndarray, samples: int, steps: int, seed: int = 0,
+                 sign: float = -1.0) -> dict:
+    """The value path (:func:`value_path_agent`) trained end to end on the pretraining
+    corpus's states instead of the env's: the ``action`` samples of ``samples`` corpus
+    samples (the default corpus, other gridworlds than the benchmarks), their value targets
+    (:func:`vlmagent.pretrain.corpus_config.value_target`), ``steps`` steps. Then read on
+    the env's states, none of which it saw: a ridge fit of its value input (fitted on the
+    training episodes, R^2 on the held-out ones) and its head's own predictions (their
+    correlation with ``sign * y``: -1 for a distance, +1 for a return). What a critic
+    pretrained with the model, before any RL, would know of the benchmark envs."""
+    import torch
+
+    from vlmagent.pretrain.corpus import CorpusConfig, iter_corpus
+
+    agent = value_path_agent(env, model, opts, seed)
+    corpus = [s for s in iter_corpus(samples, seed + 17, 224, CorpusConfig())
+              if s.task == "action" and s.value is not None]
+    cobs = {"image": np.stack([s.image for s in corpus]), "text": [s.description for s in corpus]}
+    cy = np.array([s.value for s in corpus])
+    held = np.nonzero(~train)[0]
+
+    def check(step: int) -> None:
+        if step % 1000 == 0:
+            c = float(np.corrcoef(values_of(agent, obs, held), sign * y[held])[0, 1])
+            print(f"{env}: corpus-trained value path, step {step}: its head's correlation "
+                  f"with the target on the env's held-out states {c:+.3f}", flush=True)
+
+    fit_value_path(agent, cobs, (cy - cy.mean()) / (cy.std() + 1e-12), np.arange(len(cy)),
+                   steps, seed, check)
+    with torch.no_grad():
+        agent.train(False)
+        x = np.concatenate([agent.scorer.score_encoded(agent._encode(
+            obs["image"][i:i + 32], list(obs["text"][i:i + 32]))).value_hidden.numpy()
+            for i in range(0, len(y), 32)]).astype(np.float64)
+    p = values_of(agent, obs, held)
+    return {"corpus_states": len(cy), "corpus_tune_steps": steps,
+            "r2_corpus_tuned": round(ridge_r2(x[train], y[train], x[~train], y[~train]), 3),
+            "corpus_tuned_head_corr": round(float(np.corrcoef(p, sign * y[held])[0, 1]), 3)}
 
 
 def main() -> None:
@@ -317,6 +386,9 @@ def main() -> None:
     parser.add_argument("--tune", type=int, default=0, metavar="STEPS",
                         help="also the value path trained end to end (LoRA on the top two "
                              "layers + the head) for STEPS steps")
+    parser.add_argument("--tune-corpus", type=int, default=0, metavar="SAMPLES",
+                        help="with --tune: train the value path on the action states of "
+                             "SAMPLES pretraining-corpus samples instead of the env's")
     args = parser.parse_args()
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     import torch
@@ -423,7 +495,15 @@ def main() -> None:
         out.update(r2_head=round(r2_head, 3), return_mean=round(float(yt.mean()), 3))
         print(f"{args.env}: the {shipped} value head's own predictions held-out R^2 "
               f"{r2_head:+.3f} (mean {p.mean():.3f}, return mean {yt.mean():.3f})")
-    if args.tune:
+    if args.tune and args.tune_corpus:
+        out.update(corpus_tuned(args.env, args.model, opts, obs, y, train, args.tune_corpus,
+                                args.tune, args.seed,
+                                -1.0 if args.target == "distance" else 1.0))
+        print(f"{args.env}: the value path trained on {out['corpus_states']} corpus states "
+              f"({args.tune} steps): its input's held-out R^2 {out['r2_corpus_tuned']:+.3f}, "
+              f"its head's correlation with the target {out['corpus_tuned_head_corr']:+.3f}",
+              flush=True)
+    elif args.tune:
         r2, early = tuned_r2(args.env, args.model, opts, obs, y, train, args.tune, args.seed)
         out.update(r2_tuned=round(r2, 3), r2_tuned_early_stop=round(early, 3),
                    tune_steps=args.tune)
