@@ -80,6 +80,21 @@ def test_grid_end_to_end_reuse_and_restart(tmp_path, tiny_idefics_dir) -> None:
     assert (vlm1 / "metrics.jsonl").stat().st_mtime_ns == before
     assert json.loads(eval1.read_text())["returns"] == want["returns"]
 
+    # The same grid with another model (here: the model's folder with one more file, as a
+    # retrained bundled model would differ) neither reuses nor resumes the VLM cells.
+    made = json.loads((vlm1 / "config.json").read_text())["agent"]["model_fingerprint"]
+    zs1 = json.loads((grid / "frozenlake" / "zeroshot-seed1" / "result.json").read_text())
+    assert made and zs1["model_fingerprint"] == made
+    other = tmp_path / "retrained"
+    shutil.copytree(tiny_idefics_dir, other)
+    (other / "notes.json").write_text("{}")
+    shutil.rmtree(vlm1 / "final")  # a cell that would be resumed
+    res = invoke("compare", *common[:-5], "--model", other, "--episodes", "3", "--json",
+                 "--agents", "vlm,zeroshot", "--total-steps", "256")
+    assert res.exit_code == 2 and "made with another model" in res.output, res.output
+    assert len(res.output.strip().splitlines()) == 1
+    assert (vlm1 / "metrics.jsonl").stat().st_mtime_ns == before and not (vlm1 / "final").exists()
+
 
 def test_compare_existing_run_dirs_and_bad_inputs(tmp_path) -> None:
     res = invoke("compare")

@@ -251,6 +251,7 @@ def run_grid(
     if record < 0:
         raise VlmAgentError(f"--record must not be negative, not {record}")
     cells = plan(out, envs, agents, seeds)
+    _check_models(cells, model, vlm_options)
     todo = [c for c in cells if c.state() != "done"]
     if progress is not None:
         progress.planned(cells, todo)
@@ -289,6 +290,44 @@ def run_grid(
         if progress is not None:
             progress.finished(cell)
     return GridRun(cells, busy=busy)
+
+
+def made_with(cell: Cell) -> str | None:
+    """The fingerprint of the model a VLM cell's runs were made with (its run's agent
+    description, its results), as recorded; None where nothing records one (a new cell, a
+    CNN or random one, or one made before fingerprints were recorded)."""
+    import json
+
+    files = ([RunDir(cell.path).config, cell.eval_path / "result.json"] if cell.trains
+             else [cell.path / "result.json"])
+    for f in files:
+        if not f.is_file():
+            continue
+        data = json.loads(f.read_text())
+        agent = data.get("agent")  # config.json: the agent's description; result.json: a name
+        found = data.get("model_fingerprint") or (
+            agent.get("model_fingerprint") if isinstance(agent, dict) else None)
+        if found:
+            return str(found)
+    return None
+
+
+def _check_models(cells: list[Cell], model: str | None,
+                  vlm_options: dict[str, Any] | None) -> None:
+    """A grid's VLM cells all come from the model it is run with: a cell made with another
+    (the bundled model retrained, ``--model`` changed) is neither reused nor resumed."""
+    from vlmagent.agents.config import DEFAULT_MODEL
+    from vlmagent.models.loading import model_fingerprint
+
+    vlm = [c for c in cells if c.kind == "vlm"]
+    if not vlm:
+        return
+    now = model_fingerprint(model or (vlm_options or {}).get("model") or DEFAULT_MODEL)
+    for cell in vlm:
+        then = made_with(cell)
+        if then is not None and then != now:
+            raise VlmAgentError(f"{cell.path} was made with another model ({then}; this grid's "
+                                f"is {now}): move it away, or write this grid to another --out")
 
 
 def _holder(cell: Cell) -> str | None:

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from vlmagent.evaluate import EpisodeStats, evaluate
+from vlmagent.models.loading import model_fingerprint
 from vlmagent.stats import PairedDiff, format_diff, paired_diff
 
 #: Settings of a VLM agent that do not change its starting policy (LoRA starts at zero).
@@ -35,22 +36,6 @@ def cache_dir() -> Path:
     return Path(root) if root else Path.home() / ".cache" / "vlmagent"
 
 
-def _model_fingerprint(model: str) -> str:
-    """A local model directory by its files' names, sizes and config bytes (a changed
-    weights file changes it); a hub id by itself."""
-    path = Path(model)
-    if not path.is_dir():
-        return model
-    h = hashlib.sha256()
-    for f in sorted(path.iterdir()):
-        if f.is_file():
-            h.update(f.name.encode())
-            h.update(str(f.stat().st_size).encode())
-            if f.suffix == ".json":
-                h.update(f.read_bytes())
-    return f"{path.name}:{h.hexdigest()[:16]}"
-
-
 def baseline_key(agent: Any, env: str, env_options: dict[str, Any], episodes: int, seed: int,
                  greedy: bool) -> str:
     """The cache key of ``agent``'s starting-policy evaluation."""
@@ -58,7 +43,7 @@ def baseline_key(agent: Any, env: str, env_options: dict[str, Any], episodes: in
     cfg = {k: v for k, v in (desc.get("config") or {}).items() if k not in _NOT_IN_START}
     ident = {
         "kind": desc.get("kind"),
-        "model": _model_fingerprint(str(desc.get("model") or cfg.get("model"))),
+        "model": model_fingerprint(str(desc.get("model") or cfg.get("model"))),
         "config": cfg,
         "resolved": desc.get("resolved"),
         "action_names": desc.get("action_names"),

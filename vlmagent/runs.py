@@ -17,6 +17,7 @@ from typing import Any
 from vlmagent.agents import build_agent
 from vlmagent.errors import VlmAgentError
 from vlmagent.evaluate import EpisodeStats
+from vlmagent.models.loading import model_fingerprint
 from vlmagent.provenance import provenance
 from vlmagent.rundir import RESULT, RunDir, fresh_run_dir
 
@@ -208,6 +209,7 @@ def result_row(
         "env": env,
         "agent": agent,
         "model": model,
+        "model_fingerprint": model_fingerprint(model),
         "seed": seed,
         "greedy": greedy,
         **extra,

@@ -38,7 +38,7 @@ from vlmagent.agents.heads import (
     policy_logits,
 )
 from vlmagent.errors import VlmAgentError
-from vlmagent.models.loading import LoadedModel, load_model
+from vlmagent.models.loading import LoadedModel, load_model, model_fingerprint
 from vlmagent.prompts import PromptBuilder
 from vlmagent.scoring import ActionScorer, EncodedStates, merge_encoded
 
@@ -320,6 +320,7 @@ class VLMAgent(Agent):
             "kind": self.kind,
             "action_names": self.action_names,
             "model": self.source,
+            "model_fingerprint": model_fingerprint(self.source),
             "family": self.family.name,
             "config": asdict(self.cfg),
             "resolved": {"device": str(self.loaded.device), "dtype": str(self.loaded.dtype),

@@ -300,3 +300,25 @@ def load_model(
         source=source,
         quantize=quant,
     )
+
+
+def model_fingerprint(model: str | os.PathLike | None) -> str | None:
+    """Which weights a ``--model`` value loads: a local directory (or the bundled model) by
+    its name and its files' names, sizes and JSON bytes (a retrained model changes it); a
+    hub id by itself; None for None."""
+    if model is None:
+        return None
+    import hashlib
+
+    path = Path(resolve_model_path(model)) if str(model) in ("", *BUNDLED_MODELS) else Path(
+        os.path.expanduser(str(model)))
+    if not path.is_dir():
+        return str(model)
+    h = hashlib.sha256()
+    for f in sorted(path.iterdir()):
+        if f.is_file():
+            h.update(f.name.encode())
+            h.update(str(f.stat().st_size).encode())
+            if f.suffix == ".json":
+                h.update(f.read_bytes())
+    return f"{path.name}:{h.hexdigest()[:16]}"
