@@ -36,7 +36,7 @@ from typing import Any, Protocol
 from vlmagent.agents import kind_options
 from vlmagent.agents.lineup import GRID_AGENTS, GridAgent
 from vlmagent.errors import RunInUse, VlmAgentError
-from vlmagent.rundir import EPISODES_PAGE, RunDir, has_result
+from vlmagent.rundir import EPISODES_PAGE, RESULT, RunDir, has_result
 
 
 @dataclass(frozen=True)
@@ -298,13 +298,13 @@ def made_with(cell: Cell) -> str | None:
     CNN or random one, or one made before fingerprints were recorded)."""
     import json
 
-    files = ([RunDir(cell.path).config, cell.eval_path / "result.json"] if cell.trains
-             else [cell.path / "result.json"])
+    files = ([RunDir(cell.path).config, cell.eval_path / RESULT] if cell.trains
+             else [cell.path / RESULT])
     for f in files:
         if not f.is_file():
             continue
         data = json.loads(f.read_text())
-        agent = data.get("agent")  # config.json: the agent's description; result.json: a name
+        agent = data.get("agent")  # a run's config: the agent's description; a result: a name
         found = data.get("model_fingerprint") or (
             agent.get("model_fingerprint") if isinstance(agent, dict) else None)
         if found:
