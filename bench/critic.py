@@ -252,6 +252,16 @@ def attention_r2(seqs: list, y: np.ndarray, train: np.ndarray, seed: int = 0,
     return r2(test_i)
 
 
+def hidden_of(agent, obs: dict, which: str) -> np.ndarray:
+    """A hidden state of every state of ``obs``, in batches of 32: ``value_hidden`` (the
+    value head's input) or ``choice_hidden`` (where the actions are predicted)."""
+    feats = []
+    for i in range(0, len(obs["text"]), 32):
+        enc = agent._encode(obs["image"][i:i + 32], list(obs["text"][i:i + 32]))
+        feats.append(getattr(agent.scorer.score_encoded(enc), which).numpy())
+    return np.concatenate(feats).astype(np.float64)
+
+
 def value_path_agent(env: str, model: str, opts: dict, seed: int):
     """A fresh agent whose value path can be trained end to end: LoRA adapters on the top
     two layers and the value head, the value input NOT detached (as the default preset)."""
@@ -355,11 +365,9 @@ def corpus_tuned(env: str, model: str, opts: dict, obs: dict, y: np.ndarray,
 
     fit_value_path(agent, cobs, (cy - cy.mean()) / (cy.std() + 1e-12), np.arange(len(cy)),
                    steps, seed, check)
+    agent.train(False)
     with torch.no_grad():
-        agent.train(False)
-        x = np.concatenate([agent.scorer.score_encoded(agent._encode(
-            obs["image"][i:i + 32], list(obs["text"][i:i + 32]))).value_hidden.numpy()
-            for i in range(0, len(y), 32)]).astype(np.float64)
+        x = hidden_of(agent, obs, "value_hidden")
     p = values_of(agent, obs, held)
     return {"corpus_states": len(cy), "corpus_tune_steps": steps,
             "r2_corpus_tuned": round(ridge_r2(x[train], y[train], x[~train], y[~train]), 3),
@@ -426,13 +434,7 @@ def main() -> None:
     with torch.no_grad():
         for name in VALUE_INPUTS:
             agent.scorer.value_input = name
-            feats = []
-            for i in range(0, len(y), 32):
-                batch = {k: (v[i:i + 32] if isinstance(v, np.ndarray) else v[i:i + 32])
-                         for k, v in obs.items()}
-                feats.append(agent.scorer.score_encoded(
-                    agent._encode(batch["image"], list(batch["text"]))).value_hidden.numpy())
-            x = np.concatenate(feats).astype(np.float64)
+            x = hidden_of(agent, obs, "value_hidden")
             r2 = ridge_r2(x[train], y[train], x[~train], y[~train])
             out[f"r2_{name}"] = round(r2, 3)
             nonlinear = mlp_r2(x[train], y[train], x[~train], y[~train], args.seed)
@@ -442,13 +444,7 @@ def main() -> None:
                   f"{n_episodes} episodes)", flush=True)
         agent.scorer.value_input = agent.cfg.value_input
         # The hidden state where the actions are predicted (the policy head's input).
-        feats = []
-        for i in range(0, len(y), 32):
-            batch = {k: (v[i:i + 32] if isinstance(v, np.ndarray) else v[i:i + 32])
-                     for k, v in obs.items()}
-            feats.append(agent.scorer.score_encoded(
-                agent._encode(batch["image"], list(batch["text"]))).choice_hidden.numpy())
-        x = np.concatenate(feats).astype(np.float64)
+        x = hidden_of(agent, obs, "choice_hidden")
         r2 = ridge_r2(x[train], y[train], x[~train], y[~train])
         out["r2_choice"] = round(r2, 3)
         print(f"{args.env}: the choice token's hidden state held-out R^2 {r2:+.3f}", flush=True)

@@ -10,9 +10,10 @@ episodes per env, its actions sampled), for each state:
   then each of the env's answers ``<answer>ACTION</answer>`` is teacher-forced after that
   reasoning, and the probability of an optimal one among them is read (the answer's
   distribution given the reasoning, restricted to valid answers);
-- ``true``: the same after the reasoning the corpus would write for the state (FrozenLake:
-  where the goal is, the traps next to the agent; MiniGrid: where the nearest asked-for
-  object is, and that an object ahead is not it), so a gap between ``own`` and ``true`` is
+- ``true``: the same after the reasoning the corpus would write for the state, with the
+  corpus settings of the model's ``pretrain.json`` (FrozenLake: where the goal is, the traps
+  next to the agent; MiniGrid: where the nearest asked-for object is, and that an object
+  ahead is not it), so a gap between ``own`` and ``true`` is
   the reasoning's, a gap between ``true`` and ``score`` the answer's;
 - ``sampled``: the share of states where the written answer itself was valid and optimal;
 - ``said``: the share of states where the written reasoning is the corpus's, word for word;
@@ -35,12 +36,11 @@ import io
 import json
 import os
 import platform
-import re
 
 import numpy as np
 
 
-def states_of(agent, env_name: str, episodes: int, seed: int, style: str = "target_first"
+def states_of(agent, env_name: str, episodes: int, seed: int, corpus: dict
               ) -> list[tuple[dict, list[int], list[int], str]]:
     """(observation, optimal actions, fatal actions, the corpus's reasoning) of every step of
     the scoring policy's episodes. Fatal: the one move that ends the episode without reward
@@ -64,7 +64,7 @@ def states_of(agent, env_name: str, episodes: int, seed: int, style: str = "targ
             if lab["best"]:
                 text = str(obs["text"])
                 out.append(({"image": np.asarray(obs["image"]), "text": text}, lab["best"],
-                            lab["fatal"], true_reasoning(env, text, style)))
+                            lab["fatal"], true_reasoning(env, text, corpus)))
             probs = agent.action_probs({"image": obs["image"][None], "text": [obs["text"]]})
             action = int(torch.multinomial(probs[0], 1, generator=rng))
             obs, _, terminated, truncated, _ = env.step(action)
@@ -73,39 +73,34 @@ def states_of(agent, env_name: str, episodes: int, seed: int, style: str = "targ
     return out
 
 
-def corpus_style(model: str | None) -> str:
-    """The MiniGrid reasoning style a model was pretrained with (its ``pretrain.json``; a
-    model without one: the default)."""
+def corpus_of(model: str | None) -> dict:
+    """The corpus settings a model was pretrained with (its ``pretrain.json``; a model
+    without one: none, so the defaults)."""
     from vlmagent.models.loading import resolve_model_path
 
     record = os.path.join(resolve_model_path(model), "pretrain.json")
     if not os.path.isfile(record):
-        return "target_first"
+        return {}
     with open(record) as f:
-        return json.load(f)["corpus"].get("minigrid_reasoning", "target_first")
+        return json.load(f)["corpus"]
 
 
-def true_reasoning(env, description: str, style: str = "target_first") -> str:
-    """What the corpus's ``generate`` sample would think in this state: FrozenLake's
-    (:func:`frozenlake_scenes.reasoning`) or MiniGrid's (where the nearest asked-for object
-    is, and an object ahead that is not it, in ``style``; the same function as the
-    corpus's)."""
+def true_reasoning(env, description: str, corpus: dict) -> str:
+    """What the corpus's ``generate`` sample would think in this state, with the model's
+    ``corpus`` settings: FrozenLake's or MiniGrid's reasoning, the corpus's own functions."""
     u = env.unwrapped
     if hasattr(u, "desc"):
-        from vlmagent.pretrain.frozenlake_scenes import reasoning
+        from vlmagent.pretrain import frozenlake_scenes
 
-        return reasoning(description)
-    from vlmagent.pretrain.minigrid_scenes import _target_reasoning
+        return frozenlake_scenes.reasoning(description, corpus.get("trap_conclusions", False))
+    from vlmagent.pretrain import minigrid_scenes
     from vlmagent.pretrain.oracle import env_task, front_pos
 
     _, targets = env_task(u)
-    if hasattr(u, "targetType"):  # Fetch's missions are phrased many ways: its target
-        phrase = f"a {u.targetColor} {u.targetType}"
-    else:
-        m = re.match(r"^(?:go to|pick up|get to) (.+)$", u.mission)
-        phrase = m.group(1) if m else None
     ahead = front_pos(int(u.agent_pos[0]), int(u.agent_pos[1]), int(u.agent_dir))
-    return _target_reasoning(description, phrase, ahead in set(map(tuple, targets)), style)
+    return minigrid_scenes.reasoning(description, minigrid_scenes.mission_target(u),
+                                     ahead in set(map(tuple, targets)),
+                                     corpus.get("minigrid_reasoning", "target_first"))
 
 
 def answer_probs(gen, obs: dict, thought: str, names) -> np.ndarray:
@@ -140,7 +135,7 @@ def main() -> None:
     from vlmagent.agents import make_agent
     from vlmagent.answers import THINK_CLOSE, THINK_OPEN
 
-    rows, style = [], corpus_style(opts.get("model"))
+    rows, corpus = [], corpus_of(opts.get("model"))
     for env in args.env or ("frozenlake", "fetch", "gotoredballgrey"):
         score = make_agent("vlm", env=env, **{**opts, "policy": "score"})
         gen = make_agent("vlm", env=env, **{**opts, "policy": "generate"})
@@ -149,7 +144,7 @@ def main() -> None:
                              "own_fatal", "true_fatal", "sampled_fatal", "said_fatal")}
         with torch.no_grad():
             for obs, best, fatal, truth in states_of(score, env, args.episodes, args.seed,
-                                                     style):
+                                                     corpus):
                 batch = {"image": obs["image"][None], "text": [obs["text"]]}
                 probs = score.action_probs(batch)[0]
                 p["score"].append(float(probs[best].sum()))

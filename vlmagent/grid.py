@@ -292,7 +292,7 @@ def run_grid(
     return GridRun(cells, busy=busy)
 
 
-def made_with(cell: Cell) -> str | None:
+def _made_with(cell: Cell) -> str | None:
     """The fingerprint of the model a VLM cell's runs were made with (its run's agent
     description, its results), as recorded; None where nothing records one (a new cell, a
     CNN or random one, or one made before fingerprints were recorded)."""
@@ -324,7 +324,7 @@ def _check_models(cells: list[Cell], model: str | None,
         return
     now = model_fingerprint(model or (vlm_options or {}).get("model") or DEFAULT_MODEL)
     for cell in vlm:
-        then = made_with(cell)
+        then = _made_with(cell)
         if then is not None and then != now:
             raise VlmAgentError(f"{cell.path} was made with another model ({then}; this grid's "
                                 f"is {now}): move it away, or write this grid to another --out")

@@ -310,9 +310,11 @@ def model_fingerprint(model: str | os.PathLike | None) -> str | None:
         return None
     import hashlib
 
-    path = Path(resolve_model_path(model)) if str(model) in ("", *BUNDLED_MODELS) else Path(
-        os.path.expanduser(str(model)))
-    if not path.is_dir():
+    try:
+        path = Path(resolve_model_path(model))
+    except VlmAgentError:  # not a model folder nor a hub id: itself (loading will say why)
+        return str(model)
+    if not path.is_dir():  # a hub id
         return str(model)
     h = hashlib.sha256()
     for f in sorted(path.iterdir()):

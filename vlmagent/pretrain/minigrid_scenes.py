@@ -110,8 +110,7 @@ class MiniGridScenes:
         target_cells = set(targets)
         facing_target = [p for p in facing if front_pos(*p) in target_cells]
         mission = env.mission
-        m = re.match(r"^(?:go to|pick up|get to) (.+)$", mission)
-        target_phrase = m.group(1) if m else None
+        target_phrase = mission_target(env)
         for _ in range(cfg.poses_per_scene):
             x, y, d = self._pose(kinds, start, facing, facing_target, located, rng)
             env.agent_pos, env.agent_dir = (x, y), d
@@ -192,10 +191,10 @@ class MiniGridScenes:
             return DEFAULT_STATE_TEMPLATE.format(description), action_answer(action)
         if task == "generate":
             action = MACRO_NAMES[best[int(rng.integers(len(best)))]]
-            reasoning = _target_reasoning(description, target_phrase, ahead_is_target,
-                                          self.cfg.minigrid_reasoning)
+            thought = reasoning(description, target_phrase, ahead_is_target,
+                                self.cfg.minigrid_reasoning)
             return (generation_prompt(description, MACRO_NAMES),
-                    generation_answer(reasoning, action))
+                    generation_answer(thought, action))
         if task == "compare":
             q = "Is the object ahead of me the one my mission asks for?"
             return f"{description}\n{q}", _compare_answer(description, target_phrase,
@@ -259,8 +258,18 @@ def _matches(thing: str, target_phrase: str) -> bool:
 REASONING_STYLES = ("target_first", "ahead_first", "quoted")
 
 
-def _target_reasoning(description: str, target_phrase: str | None, ahead_is_target: bool,
-                      style: str = "target_first") -> str:
+def mission_target(env: Any) -> str | None:
+    """The phrase of the object a reset env's mission asks for (``the red ball``, ``a
+    key``), or None (a mission to reach the goal): from the mission's words, or Fetch's
+    from its target (its missions are phrased many ways; Fetch is never a corpus source)."""
+    if hasattr(env, "targetType") and hasattr(env, "targetColor"):
+        return f"a {env.targetColor} {env.targetType}"
+    m = re.match(r"^(?:go to|pick up|get to) (.+)$", env.mission)
+    return m.group(1) if m else None
+
+
+def reasoning(description: str, target_phrase: str | None, ahead_is_target: bool,
+              style: str = "target_first") -> str:
     """What a ``generate`` sample thinks on MiniGrid: where the nearest object the mission
     asks for is (or that none is in sight), and an object ahead that is not it; in the order
     and words of ``style`` (one of :data:`REASONING_STYLES`)."""
