@@ -74,15 +74,16 @@ def states_of(agent, env_name: str, episodes: int, seed: int, corpus: dict
 
 
 def corpus_of(model: str | None) -> dict:
-    """The corpus settings a model was pretrained with (its ``pretrain.json``; a model
-    without one: none, so the defaults)."""
+    """The corpus settings a model was pretrained with last (its ``pretrain.json``'s last
+    stage; a model without one: none, so the defaults)."""
     from vlmagent.models.loading import resolve_model_path
+    from vlmagent.pretrain.train import trained_corpus
 
     record = os.path.join(resolve_model_path(model), "pretrain.json")
     if not os.path.isfile(record):
         return {}
     with open(record) as f:
-        return json.load(f)["corpus"]
+        return trained_corpus(json.load(f))
 
 
 def true_reasoning(env, description: str, corpus: dict) -> str:

@@ -6,7 +6,10 @@ The bundled model is the defaults (the model card has the time and the results):
 
 ``--init DIR`` continues from a model directory (its tokenizer and weights) instead, for a
 further stage on another corpus seed or mix; ``--corpus JSON`` changes the mix (fields of
-``CorpusConfig``: source and task weights, facing and text probabilities, ...).
+``CorpusConfig``: source and task weights, facing and text probabilities, ...); ``--then
+JSON`` (repeatable) adds a further stage in the same command, a JSON object of the
+``PretrainConfig`` fields it changes (``vlmagent.pretrain.train.STAGE_FIELDS``), e.g.
+``'{"steps": 1500, "lr": 1e-3, "corpus_overrides": {"text_prob": 1.0}}'``.
 
 Generates the synthetic corpus from NON-benchmark gridworld scenes
 (:mod:`vlmagent.pretrain.corpus`), trains a byte-level BPE tokenizer and an Idefics v1
@@ -21,23 +24,41 @@ import dataclasses
 import json
 from pathlib import Path
 
-from vlmagent.pretrain.train import PretrainConfig, pretrain
+from vlmagent.errors import VlmAgentError
+from vlmagent.pretrain.train import PretrainConfig, pretrain, stage_configs
+
+
+def json_object(text: str, option: str, of: type) -> dict:
+    """``option``'s JSON object, checked against the fields of the dataclass ``of`` (one-line
+    exit)."""
+    try:
+        given = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise SystemExit(f"{option}: not JSON ({err})") from None
+    if not isinstance(given, dict):
+        raise SystemExit(f"{option}: a JSON object of {of.__name__} fields")
+    known = {f.name for f in dataclasses.fields(of)}
+    if unknown := sorted(set(given) - known):
+        raise SystemExit(f"{option}: unknown fields {unknown}; known: {sorted(known)}")
+    return given
 
 
 def corpus_overrides(text: str) -> dict:
     """``--corpus``'s JSON object, checked against CorpusConfig's fields (one-line exit)."""
     from vlmagent.pretrain.corpus import CorpusConfig
 
-    try:
-        given = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise SystemExit(f"--corpus: not JSON ({err})") from None
-    if not isinstance(given, dict):
-        raise SystemExit("--corpus: a JSON object of CorpusConfig fields")
-    known = {f.name for f in dataclasses.fields(CorpusConfig)}
-    if unknown := sorted(set(given) - known):
-        raise SystemExit(f"--corpus: unknown fields {unknown}; known: {sorted(known)}")
-    return given
+    return json_object(text, "--corpus", CorpusConfig)
+
+
+def stage(text: str) -> dict:
+    """One ``--then``'s JSON object: PretrainConfig fields, its corpus_overrides checked."""
+    change = json_object(text, "--then", PretrainConfig)
+    if "corpus_overrides" in change:
+        from vlmagent.pretrain.corpus import CorpusConfig
+
+        change["corpus_overrides"] = json_object(json.dumps(change["corpus_overrides"]),
+                                                 "--then corpus_overrides", CorpusConfig)
+    return change
 
 
 def main() -> None:
@@ -48,8 +69,10 @@ def main() -> None:
     ap.add_argument("--corpus", default=None, metavar="JSON",
                     help="fields of CorpusConfig to change, e.g. "
                          "'{\"task_weights\": {\"spatial\": 1.0}, \"text_prob\": 1.0}'")
+    ap.add_argument("--then", action="append", default=[], type=stage, metavar="JSON",
+                    help="a further stage: the PretrainConfig fields it changes (repeatable)")
     for f in dataclasses.fields(PretrainConfig):
-        if f.name == "corpus_overrides":
+        if f.name in ("corpus_overrides", "then"):
             continue
         ap.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=None)
     args = ap.parse_args()
@@ -58,10 +81,17 @@ def main() -> None:
         cfg = dataclasses.replace(cfg, samples=200, steps=4, batch_size=8, hidden=64, layers=1,
                                   intermediate=128, vocab_size=600, log_every=2)
     overrides = {f.name: getattr(args, f.name) for f in dataclasses.fields(PretrainConfig)
-                 if f.name != "corpus_overrides" and getattr(args, f.name, None) is not None}
+                 if f.name not in ("corpus_overrides", "then")
+                 and getattr(args, f.name, None) is not None}
     if args.corpus is not None:
         overrides["corpus_overrides"] = corpus_overrides(args.corpus)
+    if args.then:
+        overrides["then"] = args.then
     cfg = dataclasses.replace(cfg, **overrides)
+    try:
+        stage_configs(cfg)  # a bad stage fails now, not after the first stage's hour
+    except VlmAgentError as err:
+        raise SystemExit(str(err)) from None
     if args.threads:
         import torch
 

@@ -177,6 +177,48 @@ def test_a_second_stage_continues_from_a_model_dir(tmp_path) -> None:
                  tmp_path / "c", log=lambda s: None)
 
 
+@pytest.mark.slow
+def test_a_recipes_later_stage_is_the_same_as_a_second_run_from_the_first(tmp_path) -> None:
+    """``then``: one command for a curriculum. The two-stage recipe writes the same weights
+    as the first stage's run followed by a second run ``init`` from its directory, and its
+    pretrain.json records each stage's changes, corpus and losses."""
+    from vlmagent.pretrain.train import PretrainConfig, pretrain, trained_corpus
+
+    size = dict(hidden=64, layers=1, intermediate=128, vocab_size=600)
+    first = PretrainConfig(samples=64, steps=2, batch_size=8, log_every=1, **size)
+    change = {"seed": 3, "steps": 3, "lr": 1e-3, "corpus_overrides": {"text_prob": 1.0}}
+    both = pretrain(PretrainConfig(**{**first.__dict__, "then": [change]}), tmp_path / "ab",
+                    log=lambda s: None)
+    pretrain(first, tmp_path / "a", log=lambda s: None)
+    pretrain(PretrainConfig(samples=64, steps=3, batch_size=8, log_every=1, seed=3, lr=1e-3,
+                            corpus_overrides={"text_prob": 1.0}, init=str(tmp_path / "a")),
+             tmp_path / "b", log=lambda s: None)
+    assert (tmp_path / "ab" / "model.safetensors").read_bytes() == \
+        (tmp_path / "b" / "model.safetensors").read_bytes()
+    assert (tmp_path / "ab" / "tokenizer.json").read_bytes() == \
+        (tmp_path / "a" / "tokenizer.json").read_bytes()
+    record = json.loads((tmp_path / "ab" / "pretrain.json").read_text())
+    assert record["config"]["then"] == [change] and len(record["history"]) == 2
+    (stage,) = record["stages"]
+    assert stage["changes"] == change and len(stage["history"]) == 3
+    assert record["corpus"]["text_prob"] != 1.0 and stage["corpus"]["text_prob"] == 1.0
+    assert trained_corpus(record) == stage["corpus"]
+    assert record["final_loss"] == stage["final_loss"] == both["final_loss"]
+
+
+@pytest.mark.parametrize("then,said", [
+    ('{"hidden": 128}', "stage 2: ['hidden'] cannot change after the first stage"),
+    ('{"steps": 0}', "stage 2: pretraining needs steps >= 1"),
+    ('{"corpus_overrides": {"bogus": 1}}', "--then corpus_overrides: unknown fields ['bogus']"),
+    ('{"stepz": 1}', "--then: unknown fields ['stepz']"), ("[2]", "--then: a JSON object")])
+def test_a_bad_stage_is_one_line_before_any_training(tmp_path, then, said) -> None:
+    res = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "pretrain_tiny.py"), "--out",
+         str(tmp_path / "m"), "--then", then], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 1 and said in res.stderr, res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "m").exists()
+
+
 def test_closed_gates_start_as_the_text_model_alone() -> None:
     """gate_init "zeros": at initialisation the image changes nothing (the gated
     cross-attention adds 0); "ones" passes it through. cross_layer_interval thins the

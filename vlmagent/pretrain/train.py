@@ -102,6 +102,49 @@ class PretrainConfig:
     init: str = ""
     """Continue from this model directory (its tokenizer and weights; the size fields are
     then ignored) instead of training a tokenizer and a model from scratch."""
+    then: list[dict[str, Any]] = field(default_factory=list)
+    """Further stages, in order, each continuing from the weights, tokenizer and value head
+    the stage before left (a curriculum in one command): a dict of the fields of this
+    config to change for that stage (:data:`STAGE_FIELDS`; its ``corpus_overrides`` update
+    the stage before's, field by field). A stage has its own corpus (seeded by its
+    ``seed``), optimizer and schedule, as ``init`` from the stage before's directory would
+    (``tests/test_pretrain_script.py`` checks they are the same weights)."""
+
+
+#: The fields a later stage (:attr:`PretrainConfig.then`) may change: the model's size and
+#: tokenizer are the first stage's.
+STAGE_FIELDS = ("samples", "steps", "batch_size", "lr", "warmup", "weight_decay", "grad_clip",
+                "seed", "render_size", "log_every", "value_coef", "decision_weight",
+                "corpus_overrides")
+
+
+def stage_configs(cfg: PretrainConfig) -> list[PretrainConfig]:
+    """The config of each stage of ``cfg``: itself (without ``then``), then each of
+    ``then``'s changes applied to the stage before. A bad stage is a one-line error."""
+    from dataclasses import replace
+
+    stages = [replace(cfg, then=[])]
+    for i, change in enumerate(cfg.then, start=2):
+        if not isinstance(change, dict):
+            raise VlmAgentError(f"stage {i}: a JSON object of PretrainConfig fields")
+        if bad := sorted(set(change) - set(STAGE_FIELDS)):
+            raise VlmAgentError(f"stage {i}: {bad} cannot change after the first stage; a "
+                                f"later stage may change {list(STAGE_FIELDS)}")
+        before = stages[-1]
+        corpus = {**before.corpus_overrides, **change.get("corpus_overrides", {})}
+        stages.append(replace(before, **{**change, "corpus_overrides": corpus}))
+    for i, s in enumerate(stages, start=1):
+        if s.steps < 1 or s.batch_size < 1 or s.samples < s.batch_size:
+            where = f"stage {i}: " if len(stages) > 1 else ""
+            raise VlmAgentError(f"{where}pretraining needs steps >= 1 and samples >= batch "
+                                "size >= 1")
+    return stages
+
+
+def trained_corpus(record: dict[str, Any]) -> dict[str, Any]:
+    """The corpus settings of a ``pretrain.json`` record's last stage (what the model saw
+    last: its reasoning style, say)."""
+    return record["stages"][-1]["corpus"] if record.get("stages") else record["corpus"]
 
 
 def warmup_cosine(step: int, lr: float, warmup: int, steps: int) -> float:
@@ -286,39 +329,89 @@ def pretrain(
     *,
     log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
-    """Generate the corpus, train tokenizer and model, save a model directory to ``out_dir``.
+    """Generate the corpus, train tokenizer and model, save a model directory to ``out_dir``;
+    with ``cfg.then``, each further stage in turn on the same model.
 
-    Returns the training summary (also written to ``out_dir/pretrain.json``).
+    Returns the training summary (also written to ``out_dir/pretrain.json``): the first
+    stage's config, corpus and loss history, the totals of the timings, the last stage's
+    final loss, and, for each stage after the first, ``stages``: its changes, corpus,
+    timings, history and final loss.
     """
-    import torch
-
     from vlmagent.models.loading import quiet_libraries
     from vlmagent.pretrain.corpus import CorpusConfig, iter_corpus
 
     quiet_libraries()
     origin = provenance()  # the code that runs now (the checkout may change meanwhile)
-    if cfg.steps < 1 or cfg.batch_size < 1 or cfg.samples < cfg.batch_size:
-        raise VlmAgentError("pretraining needs steps >= 1 and samples >= batch size >= 1")
+    stages = stage_configs(cfg)
+    corpora = [CorpusConfig(**s.corpus_overrides) for s in stages]  # all checked up front
     t0 = time.perf_counter()
-    corpus_cfg = CorpusConfig(**cfg.corpus_overrides)
+    first = stages[0]
     # Two passes over the same seeded stream: texts for the tokenizer, then the model inputs
     # (cheaper in memory than holding every full-size frame).
-    if cfg.init:
-        processor, model = load_processor_and_model(cfg.init)
+    if first.init:
+        processor, model = load_processor_and_model(first.init)
     else:
-        texts = _chat_texts(iter_corpus(cfg.samples, cfg.seed, cfg.render_size, corpus_cfg))
-        processor, model = build_processor_and_model(cfg, texts)
+        texts = _chat_texts(iter_corpus(first.samples, first.seed, first.render_size,
+                                        corpora[0]))
+        processor, model = build_processor_and_model(first, texts)
+    n_params = sum(p.numel() for p in model.parameters())
+    value_head, records = None, []
+    for i, (stage, corpus_cfg) in enumerate(zip(stages, corpora, strict=True)):
+        if len(stages) > 1:
+            log(f"stage {i + 1}/{len(stages)}")
+        record, value_head = _stage(stage, corpus_cfg, processor, model, value_head, log,
+                                    t0 if i == 0 else time.perf_counter(), n_params)
+        records.append(record)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    model.save_pretrained(out_dir)
+    processor.save_pretrained(out_dir)
+    if value_head is not None:
+        from safetensors.torch import save_file
+
+        from vlmagent.agents.heads import VALUE_HEAD_FILE
+
+        save_file({k: v.detach().contiguous() for k, v in value_head.state_dict().items()},
+                  str(out_dir / VALUE_HEAD_FILE))
+    summary = {
+        "config": asdict(cfg),
+        "corpus": records[0]["corpus"],
+        "tokenizer": {"split": cfg.tokenizer_split, "vocab_size_cap": cfg.vocab_size,
+                      "min_frequency": cfg.tokenizer_min_frequency,
+                      "vocab_size": len(processor.tokenizer)},
+        "provenance": origin,
+        "parameters": n_params,
+        "corpus_seconds": round(sum(r["corpus_seconds"] for r in records), 1),
+        "train_seconds": round(sum(r["train_seconds"] for r in records), 1),
+        "history": records[0]["history"],
+        "final_loss": records[-1]["final_loss"],
+    }
+    if len(records) > 1:
+        summary["stages"] = [{"changes": change, **record}
+                             for change, record in zip(cfg.then, records[1:], strict=True)]
+    (out_dir / "pretrain.json").write_text(json.dumps(summary, indent=1) + "\n")
+    return summary
+
+
+def _stage(cfg: PretrainConfig, corpus_cfg: Any, processor: Any, model: Any, value_head: Any,
+           log: Callable[[str], None], t0: float, n_params: int) -> tuple[dict[str, Any], Any]:
+    """One stage's corpus and optimizer steps on ``model`` (in place); returns its record
+    and the value head (``value_head`` carried on, or a new one when this stage is the
+    first to have a value loss)."""
+    import torch
+
+    from vlmagent.pretrain.corpus import iter_corpus
+
     data = _Batches(iter_corpus(cfg.samples, cfg.seed, cfg.render_size, corpus_cfg),
                     int(model.config.vision_config.image_size))
     t_corpus = time.perf_counter() - t0
     log(f"corpus: {len(data)} samples, tokenizer: {len(processor.tokenizer)} tokens "
         f"({t_corpus:.0f}s)")
     scorer, action_scorer = make_scorers(model, processor)
-
-    n_params = sum(p.numel() for p in model.parameters())
     log(f"model: Idefics v1, {n_params:,} parameters")
     torch.manual_seed(cfg.seed)
-    value_head = _value_head(cfg, model)
+    if value_head is None:
+        value_head = _value_head(cfg, model)
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and "embed" not in n]
     no_decay = [p for n, p in model.named_parameters() if not (p.ndim >= 2 and "embed" not in n)]
     if value_head is not None:
@@ -339,32 +432,9 @@ def pretrain(
         history = _train_steps(cfg, model, opt, lr_at, rng, data, scorer, action_scorer, log, t1,
                                value_head)
     model.eval()
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    model.save_pretrained(out_dir)
-    processor.save_pretrained(out_dir)
-    if value_head is not None:
-        from safetensors.torch import save_file
-
-        from vlmagent.agents.heads import VALUE_HEAD_FILE
-
-        save_file({k: v.detach().contiguous() for k, v in value_head.state_dict().items()},
-                  str(out_dir / VALUE_HEAD_FILE))
-    summary = {
-        "config": asdict(cfg),
-        "corpus": asdict(corpus_cfg),
-        "tokenizer": {"split": cfg.tokenizer_split, "vocab_size_cap": cfg.vocab_size,
-                      "min_frequency": cfg.tokenizer_min_frequency,
-                      "vocab_size": len(processor.tokenizer)},
-        "provenance": origin,
-        "parameters": n_params,
-        "corpus_seconds": round(t_corpus, 1),
-        "train_seconds": round(time.perf_counter() - t1, 1),
-        "history": history,
-        "final_loss": history[-1]["loss"] if history else None,
-    }
-    (out_dir / "pretrain.json").write_text(json.dumps(summary, indent=1) + "\n")
-    return summary
+    return {"corpus": asdict(corpus_cfg), "corpus_seconds": round(t_corpus, 1),
+            "train_seconds": round(time.perf_counter() - t1, 1), "history": history,
+            "final_loss": history[-1]["loss"] if history else None}, value_head
 
 
 def _value_head(cfg: PretrainConfig, model: Any) -> Any:
