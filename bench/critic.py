@@ -254,11 +254,14 @@ def attention_r2(seqs: list, y: np.ndarray, train: np.ndarray, seed: int = 0,
 
 def hidden_of(agent, obs: dict, which: str) -> np.ndarray:
     """A hidden state of every state of ``obs``, in batches of 32: ``value_hidden`` (the
-    value head's input) or ``choice_hidden`` (where the actions are predicted)."""
+    value head's input: the critic's own forward with ``--set critic=adapter``) or
+    ``choice_hidden`` (where the actions are predicted)."""
     feats = []
     for i in range(0, len(obs["text"]), 32):
         enc = agent._encode(obs["image"][i:i + 32], list(obs["text"][i:i + 32]))
-        feats.append(getattr(agent.scorer.score_encoded(enc), which).numpy())
+        out = agent.scorer.score_encoded(enc)
+        x = agent.critic_input(out, enc) if which == "value_hidden" else out.choice_hidden
+        feats.append(x.detach().numpy())
     return np.concatenate(feats).astype(np.float64)
 
 

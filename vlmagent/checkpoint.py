@@ -4,7 +4,9 @@ Layout of one checkpoint (a run's ``final/`` or ``checkpoints/step-N/``: :mod:`v
 
     <weights>            whatever ``agent.save_weights`` writes: a LoRA adapter
                          (adapter_config.json, adapter_model.safetensors) and
-                         value_head.safetensors for VLMs, model.safetensors for the CNN
+                         value_head.safetensors for VLMs (with ``--critic adapter``
+                         the critic's adapter and the value head in critic/),
+                         model.safetensors for the CNN
     vlmagent.json        format_version, package_version, env, env_options, global_step,
                          weight_files, and "agent": ``agent.describe()`` (base model,
                          prompts, scoring, action names, ...)

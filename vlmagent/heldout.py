@@ -27,7 +27,7 @@ from vlmagent.stats import PairedDiff, format_diff, paired_diff
 #: Settings of a VLM agent that do not change its starting policy (LoRA starts at zero).
 _NOT_IN_START = ("lora_r", "lora_alpha", "lora_dropout", "lora_targets", "lora_layers",
                  "value_input", "detach_value", "device", "reasoning_weight", "policy_head",
-                 "prior_cutoff", "pretrained_value_head")
+                 "prior_cutoff", "pretrained_value_head", "critic")
 
 
 def cache_dir() -> Path:

@@ -21,6 +21,8 @@ PAPER_MODEL = "HuggingFaceM4/idefics-9b-instruct"
 DEFAULT_MODEL = "tiny"
 #: The VLM agent's policies: scoring every action (Eq. 1) or writing the action.
 POLICIES = ("score", "generate")
+#: Where the value head reads the state (``VLMConfig.critic``).
+CRITICS = ("shared", "adapter")
 #: Settings of the scoring policy alone (a generating policy has no fixed action scores).
 SCORING_ONLY = ("policy_head", "prior_cutoff")
 
@@ -75,7 +77,16 @@ class VLMConfig:
     off, or a model without one: a fresh random head."""
     detach_value: bool = False
     """Train the value head on a detached hidden state, so the value loss does not move
-    the LoRA adapters (only the policy loss does)."""
+    the LoRA adapters (only the policy loss does). For ``critic shared``; the critic's own
+    adapters (``critic adapter``) always train with its head."""
+    critic: str = "shared"
+    """Where the value head reads the state: ``shared``, the hidden state of the policy's
+    own forward; ``adapter``, a second forward of the same state prompt through LoRA
+    adapters of the critic's own (same modules and rank as the policy's), so the value loss
+    never moves the policy and the critic can still learn to read the state. It starts from
+    the critic shipped with the model (``critic/`` in its folder: adapters and value head)
+    when there is one. Costs one more forward of the adapted layers per state (the frozen
+    layers below run once for both)."""
     policy_head: bool = False
     """A residual policy head: an MLP on the hidden state where the actions are predicted
     (the end of the action template) adds a logit per action to Eq. 1. Its last layer
@@ -126,6 +137,8 @@ class VLMConfig:
         if self.policy_head and self.policy == "generate":
             raise VlmAgentError("the policy head scores a fixed action set: it does not go "
                                 "with --policy generate")
+        if self.critic not in CRITICS:
+            raise VlmAgentError(f"unknown critic {self.critic!r}; choose {', '.join(CRITICS)}")
         if self.policy not in POLICIES:
             raise VlmAgentError(f"unknown policy {self.policy!r}; choose {', '.join(POLICIES)}")
         if not math.isfinite(float(self.temperature)) or self.temperature <= 0:

@@ -68,8 +68,10 @@ def dry_run_report(cfg: VLMConfig, num_actions: int, *, env: str = "fetch",
         peft_model = apply_lora(base, family, r=cfg.lora_r, alpha=cfg.lora_alpha,
                                 dropout=cfg.lora_dropout, targets=cfg.lora_targets,
                                 layers=cfg.lora_layers)
-        lora = count_lora_parameters(peft_model)
-        lora_tensors = len(lora_parameters(peft_model))
+        # The critic's own adapters (critic adapter) are a second set of the same shape.
+        copies = 2 if cfg.critic == "adapter" else 1
+        lora = copies * count_lora_parameters(peft_model)
+        lora_tensors = copies * len(lora_parameters(peft_model))
     from vlmagent.models.families import text_config, text_hidden_size
     from vlmagent.scoring import value_input_size
 

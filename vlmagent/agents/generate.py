@@ -185,8 +185,7 @@ class GeneratingVLMAgent(VLMAgent):
         logprob = torch.zeros(b_count, device=lp.device).index_add(0, row, weights * lp)
         counts = torch.tensor([len(s.tokens) for s in samples], device=lp.device)
         entropy = torch.zeros(b_count, device=lp.device).index_add(0, row, ent) / counts
-        hidden = out.value_hidden.detach() if cfg.detach_value else out.value_hidden
-        return logprob, entropy, self.value_head(hidden)
+        return logprob, entropy, self.value_head(self.critic_input(out, full))
 
     # ------------------------------------------------------------------ the agent interface
     @torch.no_grad()
@@ -229,8 +228,7 @@ class GeneratingVLMAgent(VLMAgent):
     def value(self, obs: Obs) -> torch.Tensor:
         enc = self._encode_prompts(obs)
         _, _, out = self.scorer.continuation_logprobs(enc, lambda x: x.log_softmax(-1))
-        hidden = out.value_hidden
-        return self.value_head(hidden)
+        return self.value_head(self.critic_input(out, enc))
 
     def policy(self, obs: Obs) -> tuple[torch.Tensor, torch.Tensor]:
         raise VlmAgentError("the generating policy writes its action; it has no action "

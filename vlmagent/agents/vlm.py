@@ -7,6 +7,9 @@ logits, and the value head's estimate. Departures from a textbook actor-critic:
   fp32 MLP (hidden -> 1024 -> 512 -> 1) on the hidden state of the state prompt's last
   token, taken from the same forward pass as the scores (see :mod:`vlmagent.scoring`).
   The value loss trains the adapters too (a shared trunk, as CleanRL's Atari agent).
+  With ``critic="adapter"`` the critic has adapters of its own instead: a second forward
+  of the same rows through them (:meth:`VLMAgent.critic_input`), so the value loss never
+  reaches the policy's adapters.
 - The base model always stays in eval mode, even under ``agent.train()``: dropout in
   a pretrained model would make the rollout's and the update's log-probabilities
   differ for no reason. LoRA dropout defaults to 0. The 4-bit CPU trap (zero LoRA
@@ -94,6 +97,10 @@ class VLMAgent(Agent):
             loaded.model, loaded.family, r=cfg.lora_r, alpha=cfg.lora_alpha,
             dropout=cfg.lora_dropout, targets=cfg.lora_targets, layers=cfg.lora_layers,
         )
+        if cfg.critic == "adapter":  # before the scorer: the frozen layers are below both
+            from vlmagent.models.lora import add_critic_adapter
+
+            add_critic_adapter(self.peft_model, self._shipped_critic(loaded.source))
         self.prompts = PromptBuilder(
             loaded.processor, loaded.family, state_template=cfg.state_template,
             action_template=cfg.action_template, use_image=cfg.use_image,
@@ -110,7 +117,9 @@ class VLMAgent(Agent):
             self.value_head = ValueHead(self.scorer.value_size)
             self.policy_head = (PolicyHead(self.scorer.hidden_size, len(self.action_names))
                                 if cfg.policy_head else None)
-        self.value_head_source = self._load_shipped_value_head(loaded.source)
+        self.value_head_source = (self._load_shipped_critic(loaded.source)
+                                  if cfg.critic == "adapter"
+                                  else self._load_shipped_value_head(loaded.source))
         self.value_head.to(loaded.device)
         if self.policy_head is not None:
             self.policy_head.to(loaded.device)
@@ -136,6 +145,35 @@ class VLMAgent(Agent):
         except RuntimeError as err:
             raise VlmAgentError(f"{path} does not fit this model's value head: "
                                 f"{str(err).splitlines()[0]}") from None
+        return str(path)
+
+    def _shipped_critic(self, source: str) -> Path | None:
+        """The critic pretrained with the model (``critic/`` beside its weights: adapters,
+        their config and the value head), when it has one and ``pretrained_value_head`` is
+        on; its adapters keep their own modules and rank."""
+        from vlmagent.models.lora import CRITIC
+
+        path = Path(source) / CRITIC
+        if not self.cfg.pretrained_value_head or not (path / VALUE_HEAD_FILE).is_file():
+            return None
+        return path
+
+    def _load_shipped_critic(self, source: str) -> str | None:
+        """The shipped critic's weights (:meth:`_shipped_critic`) into the critic's
+        adapters and the value head. Returns its path, or None."""
+        from vlmagent.models.lora import CRITIC, load_adapter
+
+        path = self._shipped_critic(source)
+        if path is None:
+            return None
+        from safetensors.torch import load_file
+
+        load_adapter(self.peft_model, path, CRITIC)
+        try:  # a value head of another width, or a truncated file
+            self.value_head.load_state_dict(load_file(str(path / VALUE_HEAD_FILE)))
+        except Exception as err:
+            raise VlmAgentError(f"{path / VALUE_HEAD_FILE} does not fit this model's value "
+                                f"head: {str(err).splitlines()[0]}") from None
         return str(path)
 
     @classmethod
@@ -205,6 +243,10 @@ class VLMAgent(Agent):
         return self.scorer.encode(images, texts, self.action_names)
 
     def _score(self, obs: Obs):
+        return self._score_keeping(obs)[0]
+
+    def _score_keeping(self, obs: Obs) -> tuple[Any, EncodedStates]:
+        """The scores of ``obs`` and the batch's encoding."""
         texts = list(obs["text"])
         images = obs.get("image") if self.prompts.use_image else None
         if self.prompts.use_image and images is None:
@@ -215,7 +257,7 @@ class VLMAgent(Agent):
             for key, state in zip(keys, out.lower, strict=True):
                 if key in self._encodings:
                     self._encodings[key].lower = [state]
-        return out
+        return out, enc
 
     @property
     def score_name(self) -> str:  # type: ignore[override]
@@ -246,14 +288,27 @@ class VLMAgent(Agent):
         return self._score(obs).log_likelihoods
 
     def policy(self, obs: Obs) -> tuple[torch.Tensor, torch.Tensor]:
-        out = self._score(obs)
+        out, enc = self._score_keeping(obs)
         # fp32 logits like every other agent (the scores themselves are float64).
         logits = out.log_likelihoods.float()
         if self.policy_head is not None and self._head_on:
             logits = policy_logits(logits, self.policy_head(out.choice_hidden),
                                    float(self.cfg.prior_cutoff))
-        hidden = out.value_hidden.detach() if self.cfg.detach_value else out.value_hidden
-        return logits, self.value_head(hidden)
+        return logits, self.value_head(self.critic_input(out, enc))
+
+    def critic_input(self, out: Any, enc: EncodedStates) -> torch.Tensor:
+        """The value head's input for the states ``enc`` the policy's forward ``out`` was
+        of: that forward's (``critic shared``; detached with ``detach_value``), or a
+        forward of the same rows through the critic's own adapters (``critic adapter``;
+        the frozen layers below the adapters are not run again)."""
+        if self.cfg.critic == "shared":
+            return out.value_hidden.detach() if self.cfg.detach_value else out.value_hidden
+        from vlmagent.models.lora import CRITIC, active_adapter
+
+        if out.lower is not None:
+            enc.lower = list(out.lower)
+        with active_adapter(self.peft_model, CRITIC):
+            return self.scorer.value_hidden(enc)
 
     @contextlib.contextmanager
     def starting_policy(self) -> Any:
@@ -270,24 +325,34 @@ class VLMAgent(Agent):
     def trainable_groups(self) -> dict[str, list[nn.Parameter]]:
         from vlmagent.models.lora import lora_parameters
 
-        groups = {"policy": lora_parameters(self.peft_model)}
+        critic = self.cfg.critic == "adapter"
+        groups = {"policy": lora_parameters(self.peft_model, "default" if critic else None)}
         if self.policy_head is not None:
             groups["head"] = list(self.policy_head.parameters())
         groups["value"] = list(self.value_head.parameters())
+        if critic:
+            from vlmagent.models.lora import CRITIC
+
+            groups["value"] += lora_parameters(self.peft_model, CRITIC)
         return groups
 
     def save_weights(self, directory: Path) -> None:
         """peft adapter (``adapter_config.json`` + ``adapter_model.safetensors``) and
-        ``value_head.safetensors``."""
+        ``value_head.safetensors``; with ``critic adapter`` the value head goes with the
+        critic's adapters into ``critic/`` (a folder a model can ship as its critic)."""
         from safetensors.torch import save_file
 
-        from vlmagent.models.lora import save_adapter
+        from vlmagent.models.lora import CRITIC, save_adapter
 
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         save_adapter(self.peft_model, directory)
+        head_dir = directory
+        if self.cfg.critic == "adapter":
+            head_dir = directory / CRITIC
+            save_adapter(self.peft_model, head_dir, CRITIC)
         state = {k: v.detach().cpu().contiguous() for k, v in self.value_head.state_dict().items()}
-        save_file(state, str(directory / VALUE_HEAD_FILE))
+        save_file(state, str(head_dir / VALUE_HEAD_FILE))
         if self.policy_head is not None:
             state = {k: v.detach().cpu().contiguous()
                      for k, v in self.policy_head.state_dict().items()}
@@ -301,6 +366,11 @@ class VLMAgent(Agent):
         directory = Path(directory)
         load_adapter(self.peft_model, directory)
         path = directory / VALUE_HEAD_FILE
+        if self.cfg.critic == "adapter":
+            from vlmagent.models.lora import CRITIC
+
+            load_adapter(self.peft_model, directory / CRITIC, CRITIC)
+            path = directory / CRITIC / VALUE_HEAD_FILE
         if not path.is_file():
             raise VlmAgentError(f"no value head in {directory} ({VALUE_HEAD_FILE} missing)")
         self.value_head.load_state_dict(load_file(str(path), device=str(self.device)))

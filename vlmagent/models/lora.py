@@ -16,8 +16,9 @@ count at 4 bytes a parameter.
 
 from __future__ import annotations
 
+import contextlib
 import re
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -119,32 +120,95 @@ def apply_lora(
     return peft_model
 
 
-def lora_parameters(peft_model: nn.Module) -> list[nn.Parameter]:
-    """The adapter parameters (what the policy optimizer group trains)."""
-    return [p for n, p in peft_model.named_parameters() if "lora_" in n]
+def lora_parameters(peft_model: nn.Module, adapter: str | None = None) -> list[nn.Parameter]:
+    """The adapter parameters (what the policy optimizer group trains): every adapter's,
+    or only those of the adapter named ``adapter`` (peft's ``default``, :data:`CRITIC`)."""
+    return [p for n, p in peft_model.named_parameters()
+            if "lora_" in n and (adapter is None or f".{adapter}." in f"{n}.")]
+
+
+#: The name of the critic's own adapter (``VLMConfig.critic = "adapter"``), beside peft's
+#: ``default`` (the policy's); also the folder it is saved in.
+CRITIC = "critic"
+
+
+def add_critic_adapter(peft_model: Any, like: Path | None = None) -> None:
+    """A second set of LoRA adapters, :data:`CRITIC`, as trainable as the policy's
+    (``default``, which stays the one the forwards use): configured as the adapter saved
+    in ``like`` (a shipped critic: its modules, rank and scaling; load its weights with
+    :func:`load_adapter`), else as the policy's, starting at zero (``B = 0``)."""
+    import copy
+
+    if like is not None:
+        from peft import LoraConfig
+
+        config = LoraConfig.from_pretrained(str(like))
+        config.inference_mode = False
+    else:
+        config = copy.deepcopy(peft_model.peft_config["default"])
+    peft_model.add_adapter(CRITIC, config)
+    with active_adapter(peft_model, "default"):  # only to restore the grads after adding
+        pass
+    for p in lora_parameters(peft_model):
+        p.requires_grad_(True)
+
+
+@contextlib.contextmanager
+def active_adapter(peft_model: Any, name: str) -> Iterator[None]:
+    """The forwards inside use adapter ``name`` (the others are skipped); which
+    parameters train is left as it was (peft's ``set_adapter`` would freeze the others)."""
+    params = lora_parameters(peft_model)
+    grads = [p.requires_grad for p in params]
+    before = peft_model.active_adapter
+    peft_model.set_adapter(name)
+    for p, g in zip(params, grads, strict=True):
+        p.requires_grad_(g)
+    try:
+        yield
+    finally:
+        peft_model.set_adapter(before)
+        for p, g in zip(params, grads, strict=True):
+            p.requires_grad_(g)
 
 
 def count_lora_parameters(peft_model: nn.Module) -> int:
     return sum(p.numel() for p in lora_parameters(peft_model))
 
 
-def save_adapter(peft_model: Any, directory: Path) -> None:
-    """Write ``adapter_config.json`` + ``adapter_model.safetensors`` (peft's own format,
-    loadable with ``PeftModel.from_pretrained(base, directory)``)."""
-    peft_model.save_pretrained(str(directory))
+def save_adapter(peft_model: Any, directory: Path, adapter: str = "default") -> None:
+    """Write adapter ``adapter``'s ``adapter_config.json`` + ``adapter_model.safetensors``
+    into ``directory`` (peft's own format, loadable with ``PeftModel.from_pretrained(base,
+    directory)``)."""
+    if adapter == "default":
+        peft_model.save_pretrained(str(directory), selected_adapters=["default"])
+        return
+    import tempfile
+
+    # peft writes a non-default adapter into a subfolder named after it.
+    with tempfile.TemporaryDirectory(dir=Path(directory).parent) as tmp:
+        peft_model.save_pretrained(tmp, selected_adapters=[adapter])
+        Path(directory).mkdir(parents=True, exist_ok=True)
+        for f in (Path(tmp) / adapter).iterdir():
+            f.replace(Path(directory) / f.name)
 
 
-def load_adapter(peft_model: Any, directory: Path) -> None:
-    """Load adapter weights written by :func:`save_adapter` into ``peft_model``."""
+def load_adapter(peft_model: Any, directory: Path, adapter: str = "default") -> None:
+    """Load adapter weights written by :func:`save_adapter` into ``peft_model``'s adapter
+    ``adapter``."""
     from peft import set_peft_model_state_dict
     from safetensors.torch import load_file
 
     path = Path(directory) / "adapter_model.safetensors"
     if not path.is_file():
         raise VlmAgentError(f"no LoRA adapter in {directory} (adapter_model.safetensors missing)")
-    state = load_file(str(path), device=str(next(peft_model.parameters()).device))
-    result = set_peft_model_state_dict(peft_model, state)
-    missing = [k for k in getattr(result, "missing_keys", []) if "lora_" in k]
+    try:
+        state = load_file(str(path), device=str(next(peft_model.parameters()).device))
+    except Exception as err:  # safetensors' own error types: a truncated or foreign file
+        raise VlmAgentError(f"{path} is not a readable adapter file: "
+                            f"{str(err).splitlines()[0]}") from None
+    result = set_peft_model_state_dict(peft_model, state, adapter_name=adapter)
+    missing = [k for k in getattr(result, "missing_keys", [])
+               if "lora_" in k and f".{adapter}." in f"{k}."]  # not another adapter's
     unexpected = list(getattr(result, "unexpected_keys", []))
     if missing or unexpected:
         raise VlmAgentError(

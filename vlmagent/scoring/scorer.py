@@ -196,6 +196,19 @@ class ActionScorer:
         out.choice_hidden = hidden[torch.arange(b_count, device=dev), last].float()
         return out
 
+    def value_hidden(self, enc: EncodedStates) -> torch.Tensor:
+        """The value head's input alone (B, H) or (B, 2H), fp32: the forward of the
+        states' rows (prefix: packed; full: each state's first prompt) without the LM
+        head. What a critic with adapters of its own reads (its adapters active)."""
+        if self.mode == "prefix":
+            hidden, _, _ = self.forward.packed_hidden(enc)
+            return value_features(hidden, enc.value_pos, self.value_input).float()
+        rows = []
+        for b in range(enc.batch_size):
+            _, hidden = self.forward.prompt_hidden(enc, b, 0)
+            rows.append(value_features(hidden[None], [enc.value_pos[b]], self.value_input)[0])
+        return torch.stack(rows).float()
+
     def continuation_logprobs(self, enc: EncodedStates, warp: Any
                               ) -> tuple[torch.Tensor, torch.Tensor, ScoreOutput]:
         """Teacher forcing of one continuation per state (``enc`` has one "action" per
