@@ -77,7 +77,7 @@ def corpus_of(model: str | None) -> dict:
     """The corpus settings a model was pretrained with last (its ``pretrain.json``'s last
     stage; a model without one: none, so the defaults)."""
     from vlmagent.models.loading import resolve_model_path
-    from vlmagent.pretrain.train import trained_corpus
+    from vlmagent.pretrain.recipe import trained_corpus
 
     record = os.path.join(resolve_model_path(model), "pretrain.json")
     if not os.path.isfile(record):

@@ -89,7 +89,8 @@ def test_the_bundled_model_is_the_pretraining_defaults() -> None:
     record = json.loads((bundled_model_dir() / "pretrain.json").read_text())
     # Recipe fields added after the bundled model was trained, at the value that is its
     # recipe (what the code did before they existed): the defaults must be these.
-    added_since = {"config": {"decision_weight": 0.0, "then": []},
+    added_since = {"config": {"decision_weight": 0.0, "then": [], "critic_steps": 0,
+                              "critic_options": {}},
                    "corpus": {"trap_conclusions": False, "minigrid_reasoning": "target_first"}}
     config = {**added_since["config"],
               **{k: v for k, v in record["config"].items() if k != "corpus_overrides"}}

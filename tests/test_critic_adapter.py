@@ -146,3 +146,60 @@ def test_saved_loaded_and_shipped_it_comes_back(tiny_idefics_dir, tmp_path) -> N
 def test_a_bad_critic_is_a_one_line_error() -> None:
     with pytest.raises(VlmAgentError, match="unknown critic 'separate'; choose shared, adapter"):
         VLMConfig(critic="separate")
+
+
+def test_the_critic_alone_gives_the_policys_values(tiny_idefics_dir) -> None:
+    """critic_values (no policy forward) is the value policy() returns."""
+    a = agent(tiny_idefics_dir, lora_layers=1)
+    perturb(lora_parameters(a.peft_model), 8)
+    with torch.no_grad():
+        torch.testing.assert_close(a.critic_values(obs()), a.policy(obs())[1],
+                                   atol=1e-6, rtol=1e-6)
+    shared = VLMAgent.from_config(VLMConfig(model=str(tiny_idefics_dir), lora_r=4), ACTIONS)
+    with pytest.raises(VlmAgentError, match="critic adapter"):
+        shared.critic_values(obs())
+
+
+@pytest.mark.slow
+def test_pretraining_ships_a_critic_that_learned(tiny_idefics_dir, tmp_path) -> None:
+    """``critic_steps``: after the model, a critic trained on the corpus's value targets is
+    written to critic/, pretrain.json records it, its fit improved, and an agent with
+    ``critic adapter`` starts from it."""
+    import json
+
+    from vlmagent.pretrain.train import PretrainConfig, pretrain
+
+    out = tmp_path / "model"
+    cfg = PretrainConfig(samples=64, steps=2, batch_size=8, hidden=64, layers=2,
+                         intermediate=128, vocab_size=600, log_every=1, critic_steps=40,
+                         critic_options={"samples": 300, "batch_size": 16, "lr": 3e-3,
+                                         "layers": 1, "lora_r": 4, "log_every": 20})
+    pretrain(cfg, out, log=lambda s: None)
+    record = json.loads((out / "pretrain.json").read_text())["critic"]
+    assert record["config"]["steps"] == 40 and record["config"]["seed"] == cfg.seed
+    assert record["states"] > 100 and record["held_out_states"] > 10
+    first, last = (h["mse"] for h in (record["history"][0], record["history"][-1]))
+    assert last < first, record["history"]
+    assert np.isfinite(record["held_out_r2"])
+    for name in ("adapter_config.json", "adapter_model.safetensors", VALUE_HEAD_FILE):
+        assert (out / CRITIC / name).is_file(), name
+    a = VLMAgent.from_config(VLMConfig(model=str(out), critic="adapter", lora_r=4,
+                                       lora_layers=2), ACTIONS)
+    assert a.value_head_source == str(out / CRITIC)
+    assert any(float(p.detach().abs().sum()) > 0 for p in lora_parameters(a.peft_model, CRITIC))
+
+
+@pytest.mark.parametrize("opts,said", [
+    ('{"bogus": 1}', "--critic-options: unknown fields ['bogus']"),
+    ('{"steps": 5}', "critic_options: unknown fields ['steps']")])
+def test_a_bad_critic_option_is_one_line(tmp_path, opts, said) -> None:
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "pretrain_tiny.py"
+    res = subprocess.run([sys.executable, str(script), "--out", str(tmp_path / "m"),
+                          "--critic-steps", "10", "--critic-options", opts],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 1 and said in res.stderr, res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "m").exists()

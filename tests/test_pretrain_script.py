@@ -182,7 +182,8 @@ def test_a_recipes_later_stage_is_the_same_as_a_second_run_from_the_first(tmp_pa
     """``then``: one command for a curriculum. The two-stage recipe writes the same weights
     as the first stage's run followed by a second run ``init`` from its directory, and its
     pretrain.json records each stage's changes, corpus and losses."""
-    from vlmagent.pretrain.train import PretrainConfig, pretrain, trained_corpus
+    from vlmagent.pretrain.recipe import trained_corpus
+    from vlmagent.pretrain.train import PretrainConfig, pretrain
 
     size = dict(hidden=64, layers=1, intermediate=128, vocab_size=600)
     first = PretrainConfig(samples=64, steps=2, batch_size=8, log_every=1, **size)

@@ -310,6 +310,19 @@ class VLMAgent(Agent):
         with active_adapter(self.peft_model, CRITIC):
             return self.scorer.value_hidden(enc)
 
+    def critic_values(self, obs: Obs) -> torch.Tensor:
+        """(B,) V(s) from the critic's own adapters alone (``critic adapter``; grad mode is
+        the caller's): no policy forward, what training the shipped critic runs."""
+        if self.cfg.critic != "adapter":
+            raise VlmAgentError("critic_values needs the critic's own adapters (critic "
+                                "adapter)")
+        from vlmagent.models.lora import CRITIC, active_adapter
+
+        enc = self._encode(obs.get("image") if self.prompts.use_image else None,
+                           list(obs["text"]))
+        with active_adapter(self.peft_model, CRITIC):
+            return self.value_head(self.scorer.value_hidden(enc))
+
     @contextlib.contextmanager
     def starting_policy(self) -> Any:
         """The zero-shot policy: the adapters disabled (they start at zero, ``B = 0``) and

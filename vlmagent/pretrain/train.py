@@ -30,6 +30,7 @@ import numpy as np
 
 from vlmagent import threads
 from vlmagent.errors import VlmAgentError
+from vlmagent.pretrain.recipe import critic_config, stage_configs
 from vlmagent.provenance import provenance
 
 
@@ -102,49 +103,20 @@ class PretrainConfig:
     init: str = ""
     """Continue from this model directory (its tokenizer and weights; the size fields are
     then ignored) instead of training a tokenizer and a model from scratch."""
+    critic_steps: int = 0
+    """Train a critic to ship with the model after its last stage, for that many steps
+    (:mod:`vlmagent.pretrain.critic`: adapters of its own and a value head, on the last
+    stage's corpus; what ``--critic adapter`` starts from); 0: none."""
+    critic_options: dict[str, Any] = field(default_factory=dict)
+    """Other fields of :class:`vlmagent.pretrain.critic.CriticConfig` for that critic."""
     then: list[dict[str, Any]] = field(default_factory=list)
     """Further stages, in order, each continuing from the weights, tokenizer and value head
     the stage before left (a curriculum in one command): a dict of the fields of this
-    config to change for that stage (:data:`STAGE_FIELDS`; its ``corpus_overrides`` update
-    the stage before's, field by field). A stage has its own corpus (seeded by its
-    ``seed``), optimizer and schedule, as ``init`` from the stage before's directory would
-    (``tests/test_pretrain_script.py`` checks they are the same weights)."""
-
-
-#: The fields a later stage (:attr:`PretrainConfig.then`) may change: the model's size and
-#: tokenizer are the first stage's.
-STAGE_FIELDS = ("samples", "steps", "batch_size", "lr", "warmup", "weight_decay", "grad_clip",
-                "seed", "render_size", "log_every", "value_coef", "decision_weight",
-                "corpus_overrides")
-
-
-def stage_configs(cfg: PretrainConfig) -> list[PretrainConfig]:
-    """The config of each stage of ``cfg``: itself (without ``then``), then each of
-    ``then``'s changes applied to the stage before. A bad stage is a one-line error."""
-    from dataclasses import replace
-
-    stages = [replace(cfg, then=[])]
-    for i, change in enumerate(cfg.then, start=2):
-        if not isinstance(change, dict):
-            raise VlmAgentError(f"stage {i}: a JSON object of PretrainConfig fields")
-        if bad := sorted(set(change) - set(STAGE_FIELDS)):
-            raise VlmAgentError(f"stage {i}: {bad} cannot change after the first stage; a "
-                                f"later stage may change {list(STAGE_FIELDS)}")
-        before = stages[-1]
-        corpus = {**before.corpus_overrides, **change.get("corpus_overrides", {})}
-        stages.append(replace(before, **{**change, "corpus_overrides": corpus}))
-    for i, s in enumerate(stages, start=1):
-        if s.steps < 1 or s.batch_size < 1 or s.samples < s.batch_size:
-            where = f"stage {i}: " if len(stages) > 1 else ""
-            raise VlmAgentError(f"{where}pretraining needs steps >= 1 and samples >= batch "
-                                "size >= 1")
-    return stages
-
-
-def trained_corpus(record: dict[str, Any]) -> dict[str, Any]:
-    """The corpus settings of a ``pretrain.json`` record's last stage (what the model saw
-    last: its reasoning style, say)."""
-    return record["stages"][-1]["corpus"] if record.get("stages") else record["corpus"]
+    config to change for that stage (:data:`vlmagent.pretrain.recipe.STAGE_FIELDS`; its
+    ``corpus_overrides`` update the stage before's, field by field). A stage has its own
+    corpus (seeded by its ``seed``), optimizer and schedule, as ``init`` from the stage
+    before's directory would (``tests/test_pretrain_script.py`` checks they are the same
+    weights)."""
 
 
 def warmup_cosine(step: int, lr: float, warmup: int, steps: int) -> float:
@@ -344,6 +316,7 @@ def pretrain(
     origin = provenance()  # the code that runs now (the checkout may change meanwhile)
     stages = stage_configs(cfg)
     corpora = [CorpusConfig(**s.corpus_overrides) for s in stages]  # all checked up front
+    critic = critic_config(cfg)
     t0 = time.perf_counter()
     first = stages[0]
     # Two passes over the same seeded stream: texts for the tokenizer, then the model inputs
@@ -389,6 +362,11 @@ def pretrain(
     if len(records) > 1:
         summary["stages"] = [{"changes": change, **record}
                              for change, record in zip(cfg.then, records[1:], strict=True)]
+    if critic is not None:
+        from vlmagent.pretrain.critic import pretrain_critic
+
+        summary["critic"] = pretrain_critic(out_dir, critic, corpora[-1], stages[-1].render_size,
+                                            log)
     (out_dir / "pretrain.json").write_text(json.dumps(summary, indent=1) + "\n")
     return summary
 
