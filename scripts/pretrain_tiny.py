@@ -25,7 +25,11 @@ import json
 from pathlib import Path
 
 from vlmagent.errors import VlmAgentError
-from vlmagent.pretrain.train import PretrainConfig, pretrain, stage_configs
+from vlmagent.pretrain.recipe import critic_config, stage_configs
+from vlmagent.pretrain.train import PretrainConfig, pretrain
+
+#: PretrainConfig's fields given as JSON (their own options), not as plain values.
+DICT_FIELDS = ("corpus_overrides", "then", "critic_options")
 
 
 def json_object(text: str, option: str, of: type) -> dict:
@@ -50,6 +54,13 @@ def corpus_overrides(text: str) -> dict:
     return json_object(text, "--corpus", CorpusConfig)
 
 
+def critic_options(text: str) -> dict:
+    """``--critic-options``' JSON object, checked against CriticConfig's fields."""
+    from vlmagent.pretrain.critic import CriticConfig
+
+    return json_object(text, "--critic-options", CriticConfig)
+
+
 def stage(text: str) -> dict:
     """One ``--then``'s JSON object: PretrainConfig fields, its corpus_overrides checked."""
     change = json_object(text, "--then", PretrainConfig)
@@ -71,8 +82,10 @@ def main() -> None:
                          "'{\"task_weights\": {\"spatial\": 1.0}, \"text_prob\": 1.0}'")
     ap.add_argument("--then", action="append", default=[], type=stage, metavar="JSON",
                     help="a further stage: the PretrainConfig fields it changes (repeatable)")
+    ap.add_argument("--critic-options", type=critic_options, default=None, metavar="JSON",
+                    help="with --critic-steps: fields of CriticConfig, e.g. '{\"lr\": 3e-4}'")
     for f in dataclasses.fields(PretrainConfig):
-        if f.name in ("corpus_overrides", "then"):
+        if f.name in DICT_FIELDS:
             continue
         ap.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=None)
     args = ap.parse_args()
@@ -81,15 +94,17 @@ def main() -> None:
         cfg = dataclasses.replace(cfg, samples=200, steps=4, batch_size=8, hidden=64, layers=1,
                                   intermediate=128, vocab_size=600, log_every=2)
     overrides = {f.name: getattr(args, f.name) for f in dataclasses.fields(PretrainConfig)
-                 if f.name not in ("corpus_overrides", "then")
-                 and getattr(args, f.name, None) is not None}
+                 if f.name not in DICT_FIELDS and getattr(args, f.name, None) is not None}
+    if args.critic_options is not None:
+        overrides["critic_options"] = args.critic_options
     if args.corpus is not None:
         overrides["corpus_overrides"] = corpus_overrides(args.corpus)
     if args.then:
         overrides["then"] = args.then
     cfg = dataclasses.replace(cfg, **overrides)
-    try:
-        stage_configs(cfg)  # a bad stage fails now, not after the first stage's hour
+    try:  # a bad stage or critic fails now, not after the first stage's hour
+        stage_configs(cfg)
+        critic_config(cfg)
     except VlmAgentError as err:
         raise SystemExit(str(err)) from None
     if args.threads:
