@@ -26,6 +26,10 @@ CPU-minutes, one panel per env, one line per OUT (setting):
     python bench/learning.py --env frozenlake --budgets 8192,32768,65536,131072 \
         --threads 1 --out runs/curves/default
     python bench/learning.py --plot runs/curves/default runs/curves/grpo --figure docs/curves.png
+
+``--pair A B`` compares two settings' curves on the same evaluation episodes (each
+checkpoint's per-episode returns are in ``curve.json``): A minus B at each env and budget,
+paired, pooled over seeds.
 """
 
 from __future__ import annotations
@@ -183,7 +187,8 @@ def run_curve(env: str, seeds: list[int], budgets: list[int], args: argparse.Nam
             per_seed[b].append({"seed": seed, "step": step, "cpu_minutes": minutes[b][-1],
                                 "mean_a": held.final.mean_return,
                                 "mean_b": held.baseline.mean_return,
-                                "mean_diff": held.diff.mean_diff, "t": held.diff.t})
+                                "mean_diff": held.diff.mean_diff, "t": held.diff.t,
+                                "returns": [float(r) for r in held.final.returns]})
             print(f"  {env} seed {seed} at {step} steps ({minutes[b][-1]:.1f} min): "
                   f"{held.final.mean_return:.3f} vs zero-shot {held.baseline.mean_return:.3f} "
                   f"({held.diff.mean_diff:+.3f}, t {held.diff.t:.2f})", flush=True)
@@ -242,6 +247,38 @@ def plot(outs: list[Path], figure: Path) -> None:
     print(f"wrote {figure}")
 
 
+def pair(a: Path, b: Path) -> list[dict[str, Any]]:
+    """Two settings' curves (``--out`` folders) against each other: at each env and budget
+    both have, A's returns minus B's on the same evaluation episodes (each seed's), pooled
+    over the seeds both have."""
+    from vlmagent.stats import paired_diff
+
+    rows = []
+    for ca in sorted(a.glob("*/curve.json")):
+        cb = b / ca.parent.name / "curve.json"
+        if not cb.is_file():
+            continue
+        pa, pb = json.loads(ca.read_text()), json.loads(cb.read_text())
+        for x in pa["points"]:
+            y = next((q for q in pb["points"] if q["budget"] == x["budget"]), None)
+            if y is None:
+                continue
+            ra, rb = [], []
+            seeds = {s["seed"]: s for s in y["per_seed"]}
+            for s in x["per_seed"]:
+                if s["seed"] in seeds and "returns" in s and "returns" in seeds[s["seed"]]:
+                    ra += s["returns"]
+                    rb += seeds[s["seed"]]["returns"]
+            if not ra:
+                continue
+            d = paired_diff(ra, rb)
+            rows.append({"env": ca.parent.name, "budget": x["budget"], **d.to_dict()})
+            print(f"{ca.parent.name} at {x['budget']} steps: {a.name} {d.mean_a:.3f}, {b.name} "
+                  f"{d.mean_b:.3f}, A - B {d.mean_diff:+.3f} (t {d.t:.2f}, 95% CI "
+                  f"[{d.ci95[0]:+.3f}, {d.ci95[1]:+.3f}], n {d.n})", flush=True)
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", action="append", choices=ENVS, help="env (repeatable)")
@@ -258,9 +295,16 @@ def main() -> None:
     parser.add_argument("--plot", type=Path, nargs="+", help="draw the curves of these --out "
                         "folders (no training)")
     parser.add_argument("--figure", type=Path, default=Path("curves.png"))
+    parser.add_argument("--pair", type=Path, nargs=2, metavar=("A", "B"),
+                        help="two --out folders' curves against each other, paired on the "
+                             "same evaluation episodes (no training)")
     args = parser.parse_args()
     if args.plot:
         plot(args.plot, args.figure)
+        return
+    if args.pair:
+        print(json.dumps({"a": str(args.pair[0]), "b": str(args.pair[1]),
+                          "rows": pair(*args.pair)}))
         return
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     import torch
