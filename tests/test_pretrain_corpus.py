@@ -19,6 +19,7 @@ from vlmagent.envs import ENVS
 from vlmagent.envs.frozenlake import FROZENLAKE_ACTIONS, RandomMapFrozenLake
 from vlmagent.envs.wrappers import MacroActions, quiet_reset
 from vlmagent.errors import VlmAgentError
+from vlmagent.pretrain import grey_room  # noqa: F401  (registers vlmagent/GoToAmongGrey-v0)
 from vlmagent.pretrain.corpus import (
     DEFAULT_SOURCE_WEIGHTS,
     TASK_NAMES,
@@ -197,6 +198,7 @@ ORACLE_ENVS = [
     "BabyAI-PickupDist-v0",
     "BabyAI-PickupLoc-v0",
     "MiniGrid-Empty-Random-6x6-v0",
+    "vlmagent/GoToAmongGrey-v0",
 ]
 
 
@@ -287,6 +289,27 @@ def test_no_benchmark_scene_ever(corpus) -> None:
     for bad in ("MiniGrid-Fetch-5x5-N2-v0", "BabyAI-GoToRedBallNoDists-v0", "frozenlake-8x8"):
         with pytest.raises(VlmAgentError, match="forbidden"):
             generate_corpus(1, seed=0, config=CorpusConfig(source_weights={bad: 1.0}))
+
+
+def test_the_grey_room_is_never_go_to_red_ball_grey() -> None:
+    """vlmagent/GoToAmongGrey-v0: every scene one colored target that is not a red ball,
+    seven grey distractors, an 8x8 room; its samples' missions name the target."""
+
+    env = gym.make(grey_room.ENV_ID).unwrapped
+    targets = set()
+    for seed in range(200):
+        quiet_reset(env, seed=seed)
+        objs = [o for o in env.grid.grid if o is not None and o.type in ("ball", "box", "key")]
+        colored = [o for o in objs if o.color != "grey"]
+        assert len(objs) == 8 and len(colored) == 1 and env.width == 8
+        target = (colored[0].type, colored[0].color)
+        assert target != ("ball", "red") and env.mission == f"go to the {target[1]} {target[0]}"
+        targets.add(target)
+    assert len(targets) == 14  # every other kind and color
+    samples = generate_corpus(30, seed=0, config=CorpusConfig(
+        source_weights={grey_room.ENV_ID: 1.0}))
+    assert {s.source for s in samples} == {grey_room.ENV_ID}
+    assert all("red ball" not in s.description.split("\n")[0] for s in samples)
 
 
 def test_bad_config_is_a_user_error() -> None:
@@ -386,7 +409,8 @@ def test_pickup_missions_are_paraphrased_but_keep_their_object(corpus) -> None:
     assert missions["pick up"] > 0 and len(missions) >= 6
 
 
-CORPUS_MODULES = ("corpus", "corpus_config", "scene_text", "frozenlake_scenes", "minigrid_scenes")
+CORPUS_MODULES = ("corpus", "corpus_config", "scene_text", "frozenlake_scenes", "minigrid_scenes",
+                  "grey_room")
 
 
 @pytest.mark.parametrize("module", CORPUS_MODULES)

@@ -147,7 +147,8 @@ def _check_config(cfg: CorpusConfig, image_size: int) -> None:
             if n is None or n < 3:
                 raise VlmAgentError(f"bad FrozenLake source {src!r}; write frozenlake-NxN, N >= 3")
         elif src not in _minigrid_ids():
-            raise VlmAgentError(f"unknown corpus source {src!r}: not a MiniGrid/BabyAI id")
+            raise VlmAgentError(f"unknown corpus source {src!r}: not a MiniGrid/BabyAI id "
+                                "(nor vlmagent/GoToAmongGrey-v0)")
     unknown = set(cfg.task_weights) - set(TASK_NAMES)
     if unknown:
         raise VlmAgentError(f"unknown corpus tasks {sorted(unknown)}; known: {TASK_NAMES}")
@@ -170,7 +171,10 @@ def _minigrid_ids() -> set[str]:
     import gymnasium as gym
     import minigrid  # noqa: F401  (registers the MiniGrid-* and BabyAI-* ids)
 
-    return {k for k in gym.registry if k.startswith(("MiniGrid-", "BabyAI-"))}
+    from vlmagent.pretrain import grey_room
+
+    return {k for k in gym.registry if k.startswith(("MiniGrid-", "BabyAI-"))} | {
+        grey_room.ENV_ID}
 
 
 # ---------------------------------------------------------------------------- generator

@@ -89,6 +89,8 @@ class MiniGridScenes:
         if source not in self.envs:
             import gymnasium as gym
 
+            from vlmagent.pretrain import grey_room  # noqa: F401  (registers its env id)
+
             self.envs[source] = gym.make(source).unwrapped
         return self.envs[source]
 
