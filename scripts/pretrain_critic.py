@@ -29,7 +29,8 @@ def main() -> None:
     ap.add_argument("--corpus", default=None, metavar="JSON",
                     help="fields of CorpusConfig to change from the model's last corpus")
     for f in dataclasses.fields(CriticConfig):
-        ap.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=None)
+        if f.name != "corpus_overrides":  # that is --corpus
+            ap.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=None)
     args = ap.parse_args()
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from pretrain_tiny import corpus_overrides
@@ -38,11 +39,11 @@ def main() -> None:
     from vlmagent.pretrain.recipe import trained_corpus
 
     cfg = CriticConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(CriticConfig)
-                          if getattr(args, f.name) is not None})
+                          if getattr(args, f.name, None) is not None})
+    if args.corpus is not None:
+        cfg.corpus_overrides = corpus_overrides(args.corpus)
     record_path = args.model / "pretrain.json"
     corpus = trained_corpus(json.loads(record_path.read_text())) if record_path.is_file() else {}
-    if args.corpus is not None:
-        corpus = {**corpus, **corpus_overrides(args.corpus)}
     try:
         corpus_cfg = CorpusConfig(**corpus)
         if not (args.model / "config.json").is_file():
@@ -54,7 +55,6 @@ def main() -> None:
         record = pretrain_critic(args.model, cfg, corpus_cfg, log=lambda s: print(s, flush=True))
     except VlmAgentError as err:
         raise SystemExit(str(err)) from None
-    record["corpus"] = dataclasses.asdict(corpus_cfg)
     from vlmagent.provenance import provenance
 
     record["provenance"] = provenance()

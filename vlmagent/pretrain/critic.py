@@ -17,7 +17,7 @@ from __future__ import annotations
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -51,6 +51,10 @@ class CriticConfig:
     """Seeds the corpus draw (offset from the model's), the value head and the batches."""
     log_every: int = 250
     """Steps between log lines."""
+    corpus_overrides: dict[str, Any] = field(default_factory=dict)
+    """Fields of :class:`~vlmagent.pretrain.corpus.CorpusConfig` to change, for the
+    critic's states, from the corpus the model was pretrained on last (its mix of sources,
+    say)."""
 
 
 def corpus_states(samples: int, seed: int, corpus_cfg: Any, image_size: int, render_size: int
@@ -80,8 +84,12 @@ def pretrain_critic(model_dir: str | Path, cfg: CriticConfig, corpus_cfg: Any,
                     render_size: int = 224, log: Callable[[str], None] = print
                     ) -> dict[str, Any]:
     """Train the critic of the model in ``model_dir`` and write it to ``model_dir/critic/``
-    (atomically: an earlier critic stays until the new one is complete). Returns the
-    record pretrain.json keeps (config, states, timings, losses, held-out R^2)."""
+    (atomically: an earlier critic stays until the new one is complete). ``corpus_cfg``:
+    the corpus the model was pretrained on last, ``cfg.corpus_overrides`` applied here.
+    Returns the record pretrain.json keeps (config, corpus, states, timings, losses,
+    held-out R^2)."""
+    import dataclasses
+
     import torch
 
     from vlmagent.agents.config import VLMConfig
@@ -89,6 +97,7 @@ def pretrain_critic(model_dir: str | Path, cfg: CriticConfig, corpus_cfg: Any,
     from vlmagent.models.lora import CRITIC
 
     model_dir = Path(model_dir)
+    corpus_cfg = dataclasses.replace(corpus_cfg, **cfg.corpus_overrides)
     t0 = time.perf_counter()
     agent = VLMAgent.from_config(
         VLMConfig(model=str(model_dir), critic="adapter", lora_layers=cfg.layers,
@@ -139,7 +148,8 @@ def pretrain_critic(model_dir: str | Path, cfg: CriticConfig, corpus_cfg: Any,
                 log(f"critic step {step}/{cfg.steps} value MSE {line['mse']:.5f} "
                     f"({step / (time.perf_counter() - t1):.2f} steps/s)")
                 window = []
-    record = {"config": cfg.__dict__.copy(), "states": int(len(fit)),
+    record = {"config": dataclasses.asdict(cfg), "corpus": dataclasses.asdict(corpus_cfg),
+              "states": int(len(fit)),
               "held_out_states": int(len(held)), "held_out_r2": round(r2(held), 4),
               "corpus_seconds": round(t_corpus, 1),
               "train_seconds": round(time.perf_counter() - t1, 1), "history": history}

@@ -50,6 +50,11 @@ def critic_config(cfg: Any) -> Any:
     known = set(CriticConfig.__dataclass_fields__) - {"steps"}
     if bad := sorted(set(cfg.critic_options) - known):
         raise VlmAgentError(f"critic_options: unknown fields {bad}; known: {sorted(known)}")
+    from vlmagent.pretrain.corpus import CorpusConfig
+
+    corpus = dict(cfg.critic_options.get("corpus_overrides") or {})
+    if bad := sorted(set(corpus) - set(CorpusConfig.__dataclass_fields__)):
+        raise VlmAgentError(f"critic_options corpus_overrides: unknown fields {bad}")
     return CriticConfig(**{"seed": cfg.seed, **cfg.critic_options, "steps": cfg.critic_steps})
 
 
