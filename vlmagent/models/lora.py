@@ -147,8 +147,7 @@ def add_critic_adapter(peft_model: Any, like: Path | None = None) -> None:
     else:
         config = copy.deepcopy(peft_model.peft_config["default"])
     peft_model.add_adapter(CRITIC, config)
-    with active_adapter(peft_model, "default"):  # only to restore the grads after adding
-        pass
+    peft_model.set_adapter("default")  # which also freezes every other adapter: undone
     for p in lora_parameters(peft_model):
         p.requires_grad_(True)
 
