@@ -171,10 +171,9 @@ def _minigrid_ids() -> set[str]:
     import gymnasium as gym
     import minigrid  # noqa: F401  (registers the MiniGrid-* and BabyAI-* ids)
 
-    from vlmagent.pretrain import grey_room
+    from vlmagent.pretrain.grey_room import ENV_ID
 
-    return {k for k in gym.registry if k.startswith(("MiniGrid-", "BabyAI-"))} | {
-        grey_room.ENV_ID}
+    return {k for k in gym.registry if k.startswith(("MiniGrid-", "BabyAI-"))} | {ENV_ID}
 
 
 # ---------------------------------------------------------------------------- generator

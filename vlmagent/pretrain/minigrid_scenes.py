@@ -89,8 +89,9 @@ class MiniGridScenes:
         if source not in self.envs:
             import gymnasium as gym
 
-            from vlmagent.pretrain import grey_room  # noqa: F401  (registers its env id)
+            from vlmagent.pretrain.grey_room import register
 
+            register()  # the corpus's own env id
             self.envs[source] = gym.make(source).unwrapped
         return self.envs[source]
 
