@@ -155,6 +155,8 @@ def test_the_critic_alone_gives_the_policys_values(tiny_idefics_dir) -> None:
     with torch.no_grad():
         torch.testing.assert_close(a.critic_values(obs()), a.policy(obs())[1],
                                    atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(a.value(obs()), a.policy(obs())[1].detach(), atol=1e-6,
+                               rtol=1e-6)
     shared = VLMAgent.from_config(VLMConfig(model=str(tiny_idefics_dir), lora_r=4), ACTIONS)
     with pytest.raises(VlmAgentError, match="critic adapter"):
         shared.critic_values(obs())

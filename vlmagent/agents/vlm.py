@@ -310,6 +310,13 @@ class VLMAgent(Agent):
         with active_adapter(self.peft_model, CRITIC):
             return self.scorer.value_hidden(enc)
 
+    @torch.no_grad()
+    def value(self, obs: Obs) -> torch.Tensor:
+        """(B,) V(s) alone: with the critic's own adapters, without the policy's forward."""
+        if self.cfg.critic == "adapter":
+            return self.critic_values(obs)
+        return super().value(obs)
+
     def critic_values(self, obs: Obs) -> torch.Tensor:
         """(B,) V(s) from the critic's own adapters alone (``critic adapter``; grad mode is
         the caller's): no policy forward, what training the shipped critic runs."""
