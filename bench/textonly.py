@@ -167,10 +167,14 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None, help="JSON of the probe history")
     args = ap.parse_args()
     if args.task == "share":
-        sys.path.insert(0, str(ROOT / "scripts"))
-        from pretrain_tiny import corpus_overrides
+        from vlmagent.errors import VlmAgentError
+        from vlmagent.pretrain.recipe import corpus_option
 
-        print(json.dumps(decision_share(corpus_overrides(args.corpus), args.samples, args.seed)))
+        try:
+            corpus = corpus_option(args.corpus)
+        except VlmAgentError as err:
+            raise SystemExit(str(err)) from None
+        print(json.dumps(decision_share(corpus, args.samples, args.seed)))
         return
     if args.steps < 1 or args.samples < args.batch_size or args.eval_every < 1:
         raise SystemExit("textonly: need --steps >= 1, --samples >= --batch-size, "

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import sys
 from pathlib import Path
 
 from vlmagent.errors import VlmAgentError
@@ -32,19 +31,16 @@ def main() -> None:
         if f.name != "corpus_overrides":  # that is --corpus
             ap.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=None)
     args = ap.parse_args()
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from pretrain_tiny import corpus_overrides
-
     from vlmagent.pretrain.corpus import CorpusConfig
-    from vlmagent.pretrain.recipe import trained_corpus
+    from vlmagent.pretrain.recipe import corpus_option, trained_corpus
 
     cfg = CriticConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(CriticConfig)
                           if getattr(args, f.name, None) is not None})
-    if args.corpus is not None:
-        cfg.corpus_overrides = corpus_overrides(args.corpus)
     record_path = args.model / "pretrain.json"
     corpus = trained_corpus(json.loads(record_path.read_text())) if record_path.is_file() else {}
     try:
+        if args.corpus is not None:
+            cfg.corpus_overrides = corpus_option(args.corpus)
         corpus_cfg = CorpusConfig(**corpus)
         if not (args.model / "config.json").is_file():
             raise VlmAgentError(f"--model {args.model}: not a model directory (no config.json)")

@@ -25,51 +25,11 @@ import json
 from pathlib import Path
 
 from vlmagent.errors import VlmAgentError
-from vlmagent.pretrain.recipe import critic_config, stage_configs
+from vlmagent.pretrain import recipe
 from vlmagent.pretrain.train import PretrainConfig, pretrain
 
 #: PretrainConfig's fields given as JSON (their own options), not as plain values.
 DICT_FIELDS = ("corpus_overrides", "then", "critic_options")
-
-
-def json_object(text: str, option: str, of: type) -> dict:
-    """``option``'s JSON object, checked against the fields of the dataclass ``of`` (one-line
-    exit)."""
-    try:
-        given = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise SystemExit(f"{option}: not JSON ({err})") from None
-    if not isinstance(given, dict):
-        raise SystemExit(f"{option}: a JSON object of {of.__name__} fields")
-    known = {f.name for f in dataclasses.fields(of)}
-    if unknown := sorted(set(given) - known):
-        raise SystemExit(f"{option}: unknown fields {unknown}; known: {sorted(known)}")
-    return given
-
-
-def corpus_overrides(text: str) -> dict:
-    """``--corpus``'s JSON object, checked against CorpusConfig's fields (one-line exit)."""
-    from vlmagent.pretrain.corpus import CorpusConfig
-
-    return json_object(text, "--corpus", CorpusConfig)
-
-
-def critic_options(text: str) -> dict:
-    """``--critic-options``' JSON object, checked against CriticConfig's fields."""
-    from vlmagent.pretrain.critic import CriticConfig
-
-    return json_object(text, "--critic-options", CriticConfig)
-
-
-def stage(text: str) -> dict:
-    """One ``--then``'s JSON object: PretrainConfig fields, its corpus_overrides checked."""
-    change = json_object(text, "--then", PretrainConfig)
-    if "corpus_overrides" in change:
-        from vlmagent.pretrain.corpus import CorpusConfig
-
-        change["corpus_overrides"] = json_object(json.dumps(change["corpus_overrides"]),
-                                                 "--then corpus_overrides", CorpusConfig)
-    return change
 
 
 def main() -> None:
@@ -80,9 +40,9 @@ def main() -> None:
     ap.add_argument("--corpus", default=None, metavar="JSON",
                     help="fields of CorpusConfig to change, e.g. "
                          "'{\"task_weights\": {\"spatial\": 1.0}, \"text_prob\": 1.0}'")
-    ap.add_argument("--then", action="append", default=[], type=stage, metavar="JSON",
+    ap.add_argument("--then", action="append", default=[], metavar="JSON",
                     help="a further stage: the PretrainConfig fields it changes (repeatable)")
-    ap.add_argument("--critic-options", type=critic_options, default=None, metavar="JSON",
+    ap.add_argument("--critic-options", default=None, metavar="JSON",
                     help="with --critic-steps: fields of CriticConfig, e.g. '{\"lr\": 3e-4}'")
     for f in dataclasses.fields(PretrainConfig):
         if f.name in DICT_FIELDS:
@@ -95,16 +55,16 @@ def main() -> None:
                                   intermediate=128, vocab_size=600, log_every=2)
     overrides = {f.name: getattr(args, f.name) for f in dataclasses.fields(PretrainConfig)
                  if f.name not in DICT_FIELDS and getattr(args, f.name, None) is not None}
-    if args.critic_options is not None:
-        overrides["critic_options"] = args.critic_options
-    if args.corpus is not None:
-        overrides["corpus_overrides"] = corpus_overrides(args.corpus)
-    if args.then:
-        overrides["then"] = args.then
-    cfg = dataclasses.replace(cfg, **overrides)
-    try:  # a bad stage or critic fails now, not after the first stage's hour
-        stage_configs(cfg)
-        critic_config(cfg)
+    try:  # a bad option, stage or critic fails now, not after the first stage's hour
+        if args.critic_options is not None:
+            overrides["critic_options"] = recipe.critic_option(args.critic_options)
+        if args.corpus is not None:
+            overrides["corpus_overrides"] = recipe.corpus_option(args.corpus)
+        if args.then:
+            overrides["then"] = [recipe.stage_option(text) for text in args.then]
+        cfg = dataclasses.replace(cfg, **overrides)
+        recipe.stage_configs(cfg)
+        recipe.critic_config(cfg)
     except VlmAgentError as err:
         raise SystemExit(str(err)) from None
     if args.threads:

@@ -4,6 +4,8 @@ before its first hour of training."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from typing import Any
 
 from vlmagent.errors import VlmAgentError
@@ -62,3 +64,43 @@ def trained_corpus(record: dict[str, Any]) -> dict[str, Any]:
     """The corpus settings of a ``pretrain.json`` record's last stage (what the model saw
     last: its reasoning style, say)."""
     return record["stages"][-1]["corpus"] if record.get("stages") else record["corpus"]
+
+
+def json_object(text: str, option: str, of: type) -> dict[str, Any]:
+    """``option``'s JSON object (a command-line value), checked against the fields of the
+    dataclass ``of``: a one-line error for bad JSON, a non-object or an unknown field."""
+    try:
+        given = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise VlmAgentError(f"{option}: not JSON ({err})") from None
+    if not isinstance(given, dict):
+        raise VlmAgentError(f"{option}: a JSON object of {of.__name__} fields")
+    known = {f.name for f in dataclasses.fields(of)}
+    if unknown := sorted(set(given) - known):
+        raise VlmAgentError(f"{option}: unknown fields {unknown}; known: {sorted(known)}")
+    return given
+
+
+def corpus_option(text: str, option: str = "--corpus") -> dict[str, Any]:
+    """A ``--corpus`` JSON object: fields of CorpusConfig."""
+    from vlmagent.pretrain.corpus_config import CorpusConfig
+
+    return json_object(text, option, CorpusConfig)
+
+
+def critic_option(text: str) -> dict[str, Any]:
+    """A ``--critic-options`` JSON object: fields of CriticConfig."""
+    from vlmagent.pretrain.critic import CriticConfig
+
+    return json_object(text, "--critic-options", CriticConfig)
+
+
+def stage_option(text: str) -> dict[str, Any]:
+    """One ``--then`` JSON object: PretrainConfig fields, its corpus_overrides checked too."""
+    from vlmagent.pretrain.train import PretrainConfig
+
+    change = json_object(text, "--then", PretrainConfig)
+    if "corpus_overrides" in change:
+        change["corpus_overrides"] = corpus_option(json.dumps(change["corpus_overrides"]),
+                                                   "--then corpus_overrides")
+    return change
