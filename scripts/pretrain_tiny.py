@@ -9,7 +9,9 @@ further stage on another corpus seed or mix; ``--corpus JSON`` changes the mix (
 ``CorpusConfig``: source and task weights, facing and text probabilities, ...); ``--then
 JSON`` (repeatable) adds a further stage in the same command, a JSON object of the
 ``PretrainConfig`` fields it changes (``vlmagent.pretrain.train.STAGE_FIELDS``), e.g.
-``'{"steps": 1500, "lr": 1e-3, "corpus_overrides": {"text_prob": 1.0}}'``.
+``'{"steps": 1500, "lr": 1e-3, "corpus_overrides": {"text_prob": 1.0}}'``. ``--resume-from
+DIR`` takes the first stages from a folder that this recipe's run (or an earlier recipe
+with the same first stages) wrote, and trains only the rest: the same weights.
 
 Generates the synthetic corpus from NON-benchmark gridworld scenes
 (:mod:`vlmagent.pretrain.corpus`), trains a byte-level BPE tokenizer and an Idefics v1
@@ -42,6 +44,8 @@ def main() -> None:
                          "'{\"task_weights\": {\"spatial\": 1.0}, \"text_prob\": 1.0}'")
     ap.add_argument("--then", action="append", default=[], metavar="JSON",
                     help="a further stage: the PretrainConfig fields it changes (repeatable)")
+    ap.add_argument("--resume-from", type=Path, default=None, metavar="DIR",
+                    help="a model folder this recipe's first stages wrote: train the rest")
     ap.add_argument("--critic-options", default=None, metavar="JSON",
                     help="with --critic-steps: fields of CriticConfig, e.g. '{\"lr\": 3e-4}'")
     for f in dataclasses.fields(PretrainConfig):
@@ -71,7 +75,11 @@ def main() -> None:
         import torch
 
         torch.set_num_threads(args.threads)
-    summary = pretrain(cfg, args.out, log=lambda s: print(s, flush=True))
+    try:
+        summary = pretrain(cfg, args.out, log=lambda s: print(s, flush=True),
+                           resume_from=args.resume_from)
+    except VlmAgentError as err:
+        raise SystemExit(str(err)) from None
     print(json.dumps({k: v for k, v in summary.items() if k != "history"}))
 
 

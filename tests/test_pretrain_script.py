@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -205,6 +206,24 @@ def test_a_recipes_later_stage_is_the_same_as_a_second_run_from_the_first(tmp_pa
     assert record["corpus"]["text_prob"] != 1.0 and stage["corpus"]["text_prob"] == 1.0
     assert trained_corpus(record) == stage["corpus"]
     assert record["final_loss"] == stage["final_loss"] == both["final_loss"]
+    # Resumed from the first stage's folder: only the second stage trains, the same weights
+    # and record (the first stage's own numbers carried over, and where they came from).
+    recipe = PretrainConfig(**{**first.__dict__, "then": [change]})
+    again = pretrain(recipe, tmp_path / "r", log=lambda s: None, resume_from=tmp_path / "a")
+    assert (tmp_path / "r" / "model.safetensors").read_bytes() == \
+        (tmp_path / "ab" / "model.safetensors").read_bytes()
+    assert again["resumed_from"]["path"] == str(tmp_path / "a")
+    assert again["resumed_from"]["stages"] == 1
+    assert again["history"] == json.loads((tmp_path / "a" / "pretrain.json").read_text())["history"]
+    assert again["stages"][0]["history"] == stage["history"]
+    from vlmagent.errors import VlmAgentError
+
+    for bad, said in [({"lr": 0.5}, "its stage 1 has lr 0.002, this recipe's 0.5"),
+                      ({"corpus_overrides": {"text_prob": 0.9}}, "stage 1's corpus has text_prob"),
+                      ({"then": []}, "it holds 2 stages, this recipe has 1")]:
+        with pytest.raises(VlmAgentError, match=re.escape(said)):
+            pretrain(PretrainConfig(**{**recipe.__dict__, **bad}), tmp_path / "x",
+                     log=lambda s: None, resume_from=tmp_path / ("ab" if "then" in bad else "a"))
 
 
 @pytest.mark.parametrize("then,said", [

@@ -17,6 +17,18 @@ STAGE_FIELDS = ("samples", "steps", "batch_size", "lr", "warmup", "weight_decay"
                 "corpus_overrides")
 
 
+#: Recipe fields newer than a record, at the value that was the recipe before they existed
+#: (what the code did then): how an older ``pretrain.json`` (the bundled model's v5) reads.
+PREDATES: dict[str, dict[str, Any]] = {
+    "config": {"decision_weight": 0.0, "then": [], "critic_steps": 0, "critic_options": {}},
+    "corpus": {"trap_conclusions": False, "minigrid_reasoning": "target_first"},
+}
+
+#: What a stage's match with a record leaves out: the recipe's later parts, and the corpus
+#: overrides (their result, the corpus, is compared instead).
+_NOT_STAGE = ("then", "critic_steps", "critic_options", "corpus_overrides")
+
+
 def stage_configs(cfg: Any) -> list[Any]:
     """The config of each stage of ``cfg``: itself (without ``then``), then each of
     ``then``'s changes applied to the stage before. A bad stage is a one-line error."""
@@ -104,3 +116,40 @@ def stage_option(text: str) -> dict[str, Any]:
         change["corpus_overrides"] = corpus_option(json.dumps(change["corpus_overrides"]),
                                                    "--then corpus_overrides")
     return change
+
+
+def resumed_stages(record: dict[str, Any], cfg: Any, corpora: list[Any],
+                   where: str) -> list[dict[str, Any]]:
+    """The stage records of a ``pretrain.json`` (``where``'s) whose stages are this recipe's
+    first ones, for a run that resumes from that folder instead of training them again.
+
+    Each stage the record holds must be the recipe's stage of that number: the first its
+    config (less the later stages and the critic) and its corpus, each later one its changes
+    and corpus. Anything else is a one-line error naming the first field that differs.
+    """
+    from dataclasses import asdict
+
+    done = 1 + len(record.get("stages", []))
+    if done > 1 + len(cfg.then):
+        raise VlmAgentError(f"--resume-from {where}: it holds {done} stages, this recipe has "
+                            f"{1 + len(cfg.then)}")
+    config = {**PREDATES["config"], **record["config"]}
+    want = asdict(cfg)
+    kept = [{"corpus": {**PREDATES["corpus"], **record["corpus"]},
+             **{k: record[k] for k in ("corpus_seconds", "train_seconds", "history",
+                                       "final_loss")}}]
+    for key in sorted(set(want) | set(config)):
+        if key not in _NOT_STAGE and config.get(key) != want.get(key):
+            raise VlmAgentError(f"--resume-from {where}: its stage 1 has {key} "
+                                f"{config.get(key)!r}, this recipe's {want.get(key)!r}")
+    for i, stage in enumerate(record.get("stages", []), start=2):
+        if stage["changes"] != cfg.then[i - 2]:
+            raise VlmAgentError(f"--resume-from {where}: its stage {i} is not this recipe's")
+        kept.append({k: v for k, v in stage.items() if k != "changes"})
+    for i, (stage, corpus) in enumerate(zip(kept, corpora, strict=False), start=1):
+        if stage["corpus"] != asdict(corpus):
+            key = next(k for k in asdict(corpus) if stage["corpus"].get(k) != asdict(corpus)[k])
+            raise VlmAgentError(f"--resume-from {where}: its stage {i}'s corpus has {key} "
+                                f"{stage['corpus'].get(key)!r}, this recipe's "
+                                f"{asdict(corpus)[key]!r}")
+    return kept

@@ -30,7 +30,7 @@ import numpy as np
 
 from vlmagent import threads
 from vlmagent.errors import VlmAgentError
-from vlmagent.pretrain.recipe import critic_config, stage_configs
+from vlmagent.pretrain.recipe import critic_config, resumed_stages, stage_configs
 from vlmagent.provenance import provenance
 
 
@@ -300,9 +300,12 @@ def pretrain(
     out_dir: Path,
     *,
     log: Callable[[str], None] = print,
+    resume_from: str | Path | None = None,
 ) -> dict[str, Any]:
     """Generate the corpus, train tokenizer and model, save a model directory to ``out_dir``;
-    with ``cfg.then``, each further stage in turn on the same model.
+    with ``cfg.then``, each further stage in turn on the same model. ``resume_from``: a model
+    directory whose ``pretrain.json`` holds this recipe's first stages (its weights are what
+    they leave: the same as training them again); only the stages after those are trained.
 
     Returns the training summary (also written to ``out_dir/pretrain.json``): the first
     stage's config, corpus and loss history, the totals of the timings, the last stage's
@@ -318,18 +321,24 @@ def pretrain(
     corpora = [CorpusConfig(**s.corpus_overrides) for s in stages]  # all checked up front
     critic = critic_config(cfg)
     t0 = time.perf_counter()
-    first = stages[0]
+    first, records, value_head = stages[0], [], None
+    resumed = _resumed(resume_from, cfg, corpora)
     # Two passes over the same seeded stream: texts for the tokenizer, then the model inputs
     # (cheaper in memory than holding every full-size frame).
-    if first.init:
+    if resumed:
+        records = resumed["stages"]
+        processor, model = load_processor_and_model(resume_from)
+        value_head = _value_head(cfg, model, saved=Path(resume_from))
+    elif first.init:
         processor, model = load_processor_and_model(first.init)
     else:
         texts = _chat_texts(iter_corpus(first.samples, first.seed, first.render_size,
                                         corpora[0]))
         processor, model = build_processor_and_model(first, texts)
     n_params = sum(p.numel() for p in model.parameters())
-    value_head, records = None, []
     for i, (stage, corpus_cfg) in enumerate(zip(stages, corpora, strict=True)):
+        if i < len(records):
+            continue  # resumed
         if len(stages) > 1:
             log(f"stage {i + 1}/{len(stages)}")
         record, value_head = _stage(stage, corpus_cfg, processor, model, value_head, log,
@@ -362,6 +371,8 @@ def pretrain(
     if len(records) > 1:
         summary["stages"] = [{"changes": change, **record}
                              for change, record in zip(cfg.then, records[1:], strict=True)]
+    if resumed:
+        summary["resumed_from"] = resumed["from"]
     if critic is not None:
         from vlmagent.pretrain.critic import pretrain_critic
 
@@ -369,6 +380,21 @@ def pretrain(
                                             log)
     (out_dir / "pretrain.json").write_text(json.dumps(summary, indent=1) + "\n")
     return summary
+
+
+def _resumed(path: str | Path | None, cfg: PretrainConfig, corpora: list[Any]
+             ) -> dict[str, Any] | None:
+    """What ``resume_from`` holds of the recipe: its stage records, and where they came
+    from (folder, number of stages, the provenance of the run that trained them)."""
+    if path is None:
+        return None
+    record_path = Path(path) / "pretrain.json"
+    if not record_path.is_file():
+        raise VlmAgentError(f"--resume-from {path}: no pretrain.json (not a pretrained model)")
+    record = json.loads(record_path.read_text())
+    stages = resumed_stages(record, cfg, corpora, str(path))
+    return {"stages": stages, "from": {"path": str(path), "stages": len(stages),
+                                       "provenance": record.get("provenance")}}
 
 
 def _stage(cfg: PretrainConfig, corpus_cfg: Any, processor: Any, model: Any, value_head: Any,
@@ -415,15 +441,17 @@ def _stage(cfg: PretrainConfig, corpus_cfg: Any, processor: Any, model: Any, val
             "final_loss": history[-1]["loss"] if history else None}, value_head
 
 
-def _value_head(cfg: PretrainConfig, model: Any) -> Any:
+def _value_head(cfg: PretrainConfig, model: Any, saved: Path | None = None) -> Any:
     """The value head trained with the model (the agent's :class:`ValueHead`; an ``init``
-    model's own when it ships one), or None with ``value_coef`` 0."""
-    if cfg.value_coef <= 0:
-        return None
+    model's own when it ships one), or None with ``value_coef`` 0; ``saved``: the one that
+    folder ships, or None."""
     from vlmagent.agents.heads import VALUE_HEAD_FILE, ValueHead
 
+    folder = saved or (Path(cfg.init) if cfg.init else None)
+    path = folder / VALUE_HEAD_FILE if folder is not None else None
+    if (cfg.value_coef <= 0 and saved is None) or (saved and not path.is_file()):
+        return None
     head = ValueHead(int(model.config.hidden_size))
-    path = Path(cfg.init) / VALUE_HEAD_FILE if cfg.init else None
     if path is not None and path.is_file():
         from safetensors.torch import load_file
 
