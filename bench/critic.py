@@ -24,7 +24,9 @@ sampling policy's luck (the parsed position of the mission's object explains 17%
 most), so its R^2 cannot say whether the features read the state; a critic that reads the
 state can predict the distance (the value is a falling function of it). The head is then
 scored by ``head_rank``, the correlation of its predictions with minus the distance (does
-it rank nearer states higher?), not by an R^2 on another scale.
+it rank nearer states higher?), and by ``r2_head_line``: the held-out R^2 of a straight line
+from its prediction to the distance, fitted on the training states (its one number put on
+the distance's scale; no other feature).
 
 ``--attention`` adds an attention-pooling head trained on every token's hidden state of the
 state prompt (``r2_attention``: does the information sit in other tokens than the last?),
@@ -474,21 +476,26 @@ def main() -> None:
             out["r2_attention"] = round(attention_r2(seqs, y, train, args.seed), 3)
             print(f"{args.env}: an attention-pooling head on every token's hidden state "
                   f"held-out R^2 {out['r2_attention']:+.3f}", flush=True)
-        held = np.nonzero(~train)[0]
         pred = []
-        for i in range(0, len(held), 32):
-            idx = held[i:i + 32]
+        for i in range(0, len(y), 32):
+            idx = np.arange(i, min(i + 32, len(y)))
             batch = {k: (v[idx] if isinstance(v, np.ndarray) else [v[j] for j in idx])
                      for k, v in obs.items()}
             pred.append(agent.value(batch).double().numpy())
-        p, yt = np.concatenate(pred), y[~train]
+        p_all = np.concatenate(pred)
+        p, yt = p_all[~train], y[~train]
     shipped = "shipped" if agent.value_head_source is not None else "random"
     out.update(head=shipped, head_mean=round(float(p.mean()), 3))
     if args.target == "distance":  # the head predicts a value, not a distance
         rank = float(np.corrcoef(p, -yt)[0, 1]) if p.std() > 0 else float("nan")
         out["head_rank"] = round(rank, 3)
+        # Its one number read on the distance's scale: a line fitted on the training
+        # states, scored on the held-out ones.
+        line = ridge_r2(p_all[train, None], y[train], p[:, None], yt)
+        out["r2_head_line"] = round(line, 3)
         print(f"{args.env}: the {shipped} value head's own predictions against minus the "
-              f"distance: correlation {rank:+.3f}")
+              f"distance: correlation {rank:+.3f}; a line from them to the distance, fitted "
+              f"on the training states: held-out R^2 {line:+.3f}")
     else:
         r2_head = 1.0 - float(((p - yt) ** 2).mean() / max(yt.var(), 1e-12))
         out.update(r2_head=round(r2_head, 3), return_mean=round(float(yt.mean()), 3))

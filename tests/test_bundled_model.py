@@ -87,11 +87,10 @@ def test_the_bundled_model_is_the_pretraining_defaults() -> None:
     from vlmagent.pretrain.train import PretrainConfig
 
     record = json.loads((bundled_model_dir() / "pretrain.json").read_text())
-    # Recipe fields added after the bundled model was trained, at the value that is its
-    # recipe (what the code did before they existed): the defaults must be these.
-    added_since = {"config": {"decision_weight": 0.0, "then": [], "critic_steps": 0,
-                              "critic_options": {}},
-                   "corpus": {"trap_conclusions": False, "minigrid_reasoning": "target_first"}}
+    # Recipe fields added after the bundled model was trained read at the value that was
+    # its recipe (what the code did before they existed): the defaults must be these.
+    from vlmagent.pretrain.recipe import PREDATES as added_since
+
     config = {**added_since["config"],
               **{k: v for k, v in record["config"].items() if k != "corpus_overrides"}}
     assert config == {k: v for k, v in dataclasses.asdict(PretrainConfig()).items()
