@@ -1,11 +1,13 @@
 """Pretrain the bundled model ``vlmagent-tiny`` (seeded, CPU): from scratch, or on from ``--init``.
 
-The bundled model is the defaults (the model card has the time and the results)::
+The bundled model is the defaults (the model card has the time and the results): from
+scratch, ``PretrainConfig.bundled()``, its first stage, its later stage and its critic::
 
     python scripts/pretrain_tiny.py --out vlmagent/assets/vlmagent-tiny --threads 1
 
-``--init DIR`` continues from a model directory (its tokenizer and weights) instead, for a
-further stage on another corpus seed or mix; ``--corpus JSON`` changes the mix (fields of
+``--init DIR`` continues from a model directory (its tokenizer and weights) instead, for
+one further stage on another corpus seed or mix (the bundled recipe's later stage and
+critic are then left out: ``--then`` and ``--critic-steps`` add such); ``--corpus JSON`` changes the mix (fields of
 ``CorpusConfig``: source and task weights, facing and text probabilities, ...); ``--then
 JSON`` (repeatable) adds a further stage in the same command, a JSON object of the
 ``PretrainConfig`` fields it changes (``vlmagent.pretrain.train.STAGE_FIELDS``), e.g.
@@ -53,7 +55,9 @@ def main() -> None:
             continue
         ap.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=None)
     args = ap.parse_args()
-    cfg = PretrainConfig()
+    cfg = PretrainConfig.bundled()
+    if args.quick or args.init is not None:  # one stage, unless --then adds more
+        cfg = dataclasses.replace(cfg, then=[], critic_steps=0, critic_options={})
     if args.quick:
         cfg = dataclasses.replace(cfg, samples=200, steps=4, batch_size=8, hidden=64, layers=1,
                                   intermediate=128, vocab_size=600, log_every=2)

@@ -24,7 +24,7 @@ def test_bundled_model_is_small_and_complete() -> None:
                  "README.md"):
         assert (path / name).is_file(), name
     size = sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
-    assert size <= 25 * 2**20
+    assert size < 10 * 10**6  # issue 30: the model folder stays under 10 MB
 
 
 @pytest.mark.slow
@@ -78,8 +78,9 @@ def test_zero_shot_beats_random(env: str) -> None:
 
 def test_the_bundled_model_is_the_pretraining_defaults() -> None:
     """`python scripts/pretrain_tiny.py --out DIR` with no options is the bundled model's
-    recipe: its pretrain.json records the default PretrainConfig and CorpusConfig (what
-    the one command trains; seeded, so the same weights)."""
+    recipe: its pretrain.json records PretrainConfig.bundled() and the default CorpusConfig
+    (what the one command trains; seeded, so the same weights), each later stage and the
+    critic it ships included."""
     import dataclasses
     import json
 
@@ -93,6 +94,14 @@ def test_the_bundled_model_is_the_pretraining_defaults() -> None:
 
     config = {**added_since["config"],
               **{k: v for k, v in record["config"].items() if k != "corpus_overrides"}}
-    assert config == {k: v for k, v in dataclasses.asdict(PretrainConfig()).items()
+    assert config == {k: v for k, v in dataclasses.asdict(PretrainConfig.bundled()).items()
                       if k != "corpus_overrides"}
     assert {**added_since["corpus"], **record["corpus"]} == dataclasses.asdict(CorpusConfig())
+    from vlmagent.pretrain.recipe import stage_configs
+
+    later = stage_configs(PretrainConfig.bundled())[1:]
+    for stage, kept in zip(later, record.get("stages", []), strict=True):
+        assert kept["corpus"] == dataclasses.asdict(CorpusConfig(**stage.corpus_overrides))
+    assert record["critic"]["config"]["steps"] == PretrainConfig.bundled().critic_steps
+    for name in ("adapter_config.json", "adapter_model.safetensors", "value_head.safetensors"):
+        assert (bundled_model_dir() / "critic" / name).is_file(), name

@@ -30,6 +30,7 @@ def test_pretrain_quick_writes_a_loadable_model(tmp_path) -> None:
     losses = [h["loss"] for h in summary["history"]]
     assert len(losses) == 2 and all(np.isfinite(losses))
     assert summary["config"]["steps"] == 4
+    assert "stages" not in summary and "critic" not in summary  # --quick: one stage, no critic
 
     # It loads through the normal --model path and scores actions as an agent.
     from vlmagent.agents import make_agent
@@ -274,3 +275,26 @@ def test_closed_gates_start_as_the_text_model_alone() -> None:
         build_processor_and_model(PretrainConfig(gate_init="half"), texts)
     with pytest.raises(VlmAgentError, match="cross_layer_interval"):
         build_processor_and_model(PretrainConfig(layers=2, cross_layer_interval=3), texts)
+
+
+def test_the_bundled_recipe_is_valid_and_never_shows_a_benchmark() -> None:
+    """``PretrainConfig.bundled()``: each stage's corpus and the critic's pass the corpus's
+    checks (weights, never a benchmark source) before anyone spends 90 minutes on them."""
+    import dataclasses
+
+    from vlmagent.pretrain.corpus import CorpusConfig, _check_config
+    from vlmagent.pretrain.recipe import critic_config, stage_configs
+    from vlmagent.pretrain.train import PretrainConfig
+
+    cfg = PretrainConfig.bundled()
+    stages = stage_configs(cfg)
+    corpora = [CorpusConfig(**s.corpus_overrides) for s in stages]
+    critic = critic_config(cfg)
+    corpora.append(dataclasses.replace(corpora[-1], **critic.corpus_overrides))
+    for corpus in corpora:
+        _check_config(corpus, cfg.image_size)
+    assert len(stages) == 2 and critic.steps == 3000 and critic.seed == cfg.seed
+    assert corpora[1].minigrid_reasoning == "ahead_first" and stages[1].decision_weight == 1
+    assert corpora[2].source_weights["vlmagent/GoToAmongGrey-v0"] == 0.30
+    cfg.then[0]["steps"] = 1  # a copy: changing it never changes the recipe
+    assert PretrainConfig.bundled().then[0]["steps"] == 1500

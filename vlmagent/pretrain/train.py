@@ -18,6 +18,7 @@ Departures from a textbook LM pretraining run, all deliberate:
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import time
@@ -30,16 +31,15 @@ import numpy as np
 
 from vlmagent import threads
 from vlmagent.errors import VlmAgentError
-from vlmagent.pretrain.recipe import critic_config, resumed_stages, stage_configs
+from vlmagent.pretrain.recipe import BUNDLED, critic_config, resumed_stages, stage_configs
 from vlmagent.provenance import provenance
 
 
 @dataclass
 class PretrainConfig:
-    """Everything that determines the bundled model (seeded: same config, same weights).
-    The defaults are the bundled model's recipe: ``PretrainConfig()`` with the default
-    :class:`~vlmagent.pretrain.corpus.CorpusConfig` is what its ``pretrain.json`` records
-    (``tests/test_bundled_model.py`` checks it)."""
+    """Everything that determines a pretrained model (seeded: same config, same weights).
+    The defaults are the bundled model's first stage; :meth:`bundled` is its whole recipe,
+    what its ``pretrain.json`` records (``tests/test_bundled_model.py`` checks it)."""
 
     samples: int = 100_000
     """Corpus size (samples are drawn with replacement for each batch)."""
@@ -95,9 +95,7 @@ class PretrainConfig:
     the model (``value_head.safetensors``). 0: no value head."""
     decision_weight: float = 0.0
     """``generate`` samples: the weight of a second term, the answer's action given its
-    reasoning (the action's own tokens, as an ``action`` sample scores them), beside the
-    whole answer's token mean, where the one deciding token weighs 1/20 (bundled model v5:
-    0, without)."""
+    reasoning (as an ``action`` sample scores it), beside the answer's token mean."""
     corpus_overrides: dict[str, Any] = field(default_factory=dict)
     """Fields of :class:`vlmagent.pretrain.corpus.CorpusConfig` to change."""
     init: str = ""
@@ -110,13 +108,17 @@ class PretrainConfig:
     critic_options: dict[str, Any] = field(default_factory=dict)
     """Other fields of :class:`vlmagent.pretrain.critic.CriticConfig` for that critic."""
     then: list[dict[str, Any]] = field(default_factory=list)
-    """Further stages, in order, each continuing from the weights, tokenizer and value head
-    the stage before left (a curriculum in one command): a dict of the fields of this
-    config to change for that stage (:data:`vlmagent.pretrain.recipe.STAGE_FIELDS`; its
-    ``corpus_overrides`` update the stage before's, field by field). A stage has its own
-    corpus (seeded by its ``seed``), optimizer and schedule, as ``init`` from the stage
-    before's directory would (``tests/test_pretrain_script.py`` checks they are the same
-    weights)."""
+    """Further stages, each continuing from the model the stage before left: a dict of the
+    fields to change (:data:`vlmagent.pretrain.recipe.STAGE_FIELDS`; ``corpus_overrides``
+    update the stage before's, field by field), with its own corpus (its ``seed``),
+    optimizer and schedule: the same weights as ``init`` from the stage before's folder."""
+
+    @classmethod
+    def bundled(cls) -> PretrainConfig:
+        """The bundled model's recipe: the defaults, then :data:`~vlmagent.pretrain.recipe.
+        BUNDLED` (its later stage and critic). ``scripts/pretrain_tiny.py`` trains it."""
+        return cls(**copy.deepcopy(BUNDLED))
+
 
 
 def warmup_cosine(step: int, lr: float, warmup: int, steps: int) -> float:
