@@ -20,25 +20,16 @@ STAGE_FIELDS = ("samples", "steps", "batch_size", "lr", "warmup", "weight_decay"
 #: The bundled model's recipe after its first stage (the defaults of ``PretrainConfig``):
 #: what :meth:`PretrainConfig.bundled` adds. v6's second stage teaches the generating
 #: policy's answers, the comparison written first (``ahead_first``), with the answer's action
-#: weighted as an action sample's and FrozenLake's scenes doubled (the action-share run
-#: ``a45fl``: docs/results/action-share/run.sh); then the critic it ships, on the corpus with
-#: the grey rooms (docs/results/critic-adapter/grey-room.sh) and v5's task mix.
+#: weighted as an action sample's (the action-share run ``a38``:
+#: docs/results/action-share/run.sh); then the critic it ships, on the corpus with the grey
+#: rooms (docs/results/critic-adapter/grey-room.sh) and v5's task mix.
 ANSWERS_STAGE: dict[str, Any] = {
     "samples": 30000, "steps": 1500, "lr": 1e-3, "warmup": 50, "seed": 7,
     "decision_weight": 1.0,
     "corpus_overrides": {
         "minigrid_reasoning": "ahead_first",
-        "task_weights": {"action": 0.45, "generate": 0.40, "caption": 0.03, "spatial": 0.04,
+        "task_weights": {"action": 0.38, "generate": 0.47, "caption": 0.03, "spatial": 0.04,
                          "closer": 0.05, "compare": 0.0, "trap": 0.03},
-        "source_weights": {
-            "frozenlake-4x4": 0.08, "frozenlake-5x5": 0.10, "frozenlake-6x6": 0.12,
-            "frozenlake-7x7": 0.16, "frozenlake-9x9": 0.16, "frozenlake-10x10": 0.10,
-            "BabyAI-GoToLocal-v0": 0.08, "BabyAI-GoToLocalS8N7-v0": 0.05,
-            "BabyAI-GoToLocalS6N4-v0": 0.03, "BabyAI-GoToObj-v0": 0.04,
-            "BabyAI-GoToObjS4-v0": 0.02, "BabyAI-GoToObjS6-v1": 0.03,
-            "MiniGrid-GoToObject-6x6-N2-v0": 0.02, "MiniGrid-GoToObject-8x8-N2-v0": 0.03,
-            "MiniGrid-Empty-6x6-v0": 0.01, "MiniGrid-Empty-Random-6x6-v0": 0.01,
-            "BabyAI-PickupDist-v0": 0.45, "BabyAI-PickupLoc-v0": 0.35},
     },
 }
 CRITIC_OPTIONS: dict[str, Any] = {
