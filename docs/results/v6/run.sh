@@ -1,10 +1,11 @@
 #!/bin/bash
-# The bundled model v6: the defaults of PretrainConfig (python scripts/pretrain_tiny.py --out
-# DIR --threads 1 trains it from scratch, in one command). Its first stage is v5 exactly
-# (the same settings; docs/results/candidate-v5/model is v5's folder), so this resumes
-# from there and trains the rest: the second stage (answers, ahead first) and the critic.
-# Step 1 checks that today's code still trains v5's first stage: the loss at step 250 of a
-# fresh run must be v5's (pretrain.json history), to the printed digits; then it stops.
+# The bundled model v6: PretrainConfig.bundled() (python scripts/pretrain_tiny.py --out DIR
+# --threads 1 trains it from scratch, in one command). Its first stage is v5 exactly (the
+# same settings; docs/results/candidate-v5/model is v5's folder), so this resumes from there
+# and trains the rest: the second stage (answers, ahead first: the action-share run a38's
+# settings) and the critic. Step 1 checks that today's code still trains v5's first stage:
+# the loss at step 250 of a fresh run must be v5's (pretrain.json history), to the printed
+# digits; then it stops. (Run here as two processes side by side, the same commands.)
 # From the repository root:
 #   bash docs/results/v6/run.sh
 set -eo pipefail
