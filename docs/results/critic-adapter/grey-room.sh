@@ -4,7 +4,7 @@
 # corpus looks like GoToRedBallGrey's states (one object to find among seven of one color
 # in a room larger than the view; GoTo scenes are 22% of the corpus, pickups 54%). The same
 # critic training on a copy of v5 with the corpus's new GoToAmongGrey scenes
-# (vlmagent.pretrain.grey_room: never a red ball) at 30% and the pickups down (GoTo 46%,
+# (vlmagent.pretrain.grey_room: never a red ball) at 20% (weight 0.30) and the pickups down (GoTo 46%,
 # pickups 30%, FrozenLake 24% as before); then the same bench/critic.py reading on every
 # env. From the repository root:
 #   bash docs/results/critic-adapter/grey-room.sh
