@@ -11,9 +11,9 @@ from vlmagent.evaluate import evaluate
 from vlmagent.models.loading import bundled_model_dir, load_model
 
 #: Episodes per benchmark (fixed evaluation seeds, seed 0), and whether the paired
-#: difference zero-shot - random must also exceed two standard errors. v5 (2026-12-24) at
-#: 200 episodes: FrozenLake 0.830 vs 0.000, Fetch 0.926 vs 0.296, GoToRedBallGrey 0.530 vs
-#: 0.403 (t 4.6 for v4's 0.529). Until v4 the Fetch edge was small (t 1.3 at 200 episodes)
+#: difference zero-shot - random must also exceed two standard errors. v6 (2026-12-25) at
+#: 200 episodes: FrozenLake 0.840 vs 0.000, Fetch 0.931 vs 0.296, GoToRedBallGrey 0.512 vs
+#: 0.403 (v5's 0.530 had t 4.7). Until v4 the Fetch edge was small (t 1.3 at 200 episodes)
 #: and only the mean was asserted there.
 EPISODES = {"frozenlake": (20, True), "fetch": (40, True), "gotoredballgrey": (80, True)}
 
