@@ -69,7 +69,7 @@ def main() -> None:
         if args.corpus is not None:
             overrides["corpus_overrides"] = recipe.corpus_option(args.corpus)
         if args.then:
-            overrides["then"] = [recipe.stage_option(text) for text in args.then]
+            overrides["then"] = [recipe.stage_option(text, PretrainConfig) for text in args.then]
         cfg = dataclasses.replace(cfg, **overrides)
         recipe.stage_configs(cfg)
         recipe.critic_config(cfg)

@@ -141,11 +141,10 @@ def critic_option(text: str) -> dict[str, Any]:
     return json_object(text, "--critic-options", CriticConfig)
 
 
-def stage_option(text: str) -> dict[str, Any]:
-    """One ``--then`` JSON object: PretrainConfig fields, its corpus_overrides checked too."""
-    from vlmagent.pretrain.train import PretrainConfig
-
-    change = json_object(text, "--then", PretrainConfig)
+def stage_option(text: str, config: type) -> dict[str, Any]:
+    """One ``--then`` JSON object: fields of ``config`` (``PretrainConfig``, passed in: this
+    module is what it imports), its corpus_overrides checked too."""
+    change = json_object(text, "--then", config)
     if "corpus_overrides" in change:
         change["corpus_overrides"] = corpus_option(json.dumps(change["corpus_overrides"]),
                                                    "--then corpus_overrides")
