@@ -7,10 +7,11 @@ scratch, ``PretrainConfig.bundled()``, its first stage, its later stage and its 
 
 ``--init DIR`` continues from a model directory (its tokenizer and weights) instead, for
 one further stage on another corpus seed or mix (the bundled recipe's later stage and
-critic are then left out: ``--then`` and ``--critic-steps`` add such); ``--corpus JSON`` changes the mix (fields of
-``CorpusConfig``: source and task weights, facing and text probabilities, ...); ``--then
-JSON`` (repeatable) adds a further stage in the same command, a JSON object of the
-``PretrainConfig`` fields it changes (``vlmagent.pretrain.train.STAGE_FIELDS``), e.g.
+critic are then left out: ``--then`` and ``--critic-steps`` add such); ``--corpus JSON``
+changes the mix (fields of ``CorpusConfig``: source and task weights, facing and text
+probabilities, ...); ``--then JSON`` (repeatable) adds a further stage in the same
+command, a JSON object of the ``PretrainConfig`` fields it changes
+(``vlmagent.pretrain.recipe.STAGE_FIELDS``), e.g.
 ``'{"steps": 1500, "lr": 1e-3, "corpus_overrides": {"text_prob": 1.0}}'``. ``--resume-from
 DIR`` takes the first stages from a folder that this recipe's run (or an earlier recipe
 with the same first stages) wrote, and trains only the rest: the same weights.
