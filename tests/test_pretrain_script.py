@@ -32,6 +32,17 @@ def test_pretrain_quick_writes_a_loadable_model(tmp_path) -> None:
     assert summary["config"]["steps"] == 4
     assert "stages" not in summary and "critic" not in summary  # --quick: one stage, no critic
 
+    # --init continues a model for one stage: the bundled recipe's later stage and critic
+    # (PretrainConfig.bundled()) are left out unless asked for.
+    res = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "pretrain_tiny.py"), "--out",
+         str(tmp_path / "more"), "--init", str(out), "--samples", "16", "--steps", "1",
+         "--batch-size", "8", "--threads", "1"], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    more = json.loads((tmp_path / "more" / "pretrain.json").read_text())
+    assert more["config"]["init"] == str(out) and more["config"]["then"] == []
+    assert "stages" not in more and "critic" not in more
+
     # It loads through the normal --model path and scores actions as an agent.
     from vlmagent.agents import make_agent
     from vlmagent.envs import make_env

@@ -120,7 +120,6 @@ class PretrainConfig:
         return cls(**copy.deepcopy(BUNDLED))
 
 
-
 def warmup_cosine(step: int, lr: float, warmup: int, steps: int) -> float:
     """Pretraining's learning rate at ``step``: linear warm-up to ``lr`` over ``warmup``
     steps, then cosine decay to 10% of it at ``steps``."""
