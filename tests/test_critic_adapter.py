@@ -191,6 +191,31 @@ def test_pretraining_ships_a_critic_that_learned(tiny_idefics_dir, tmp_path) -> 
     assert any(float(p.detach().abs().sum()) > 0 for p in lora_parameters(a.peft_model, CRITIC))
 
 
+def test_a_critics_training_does_not_depend_on_what_ran_before(tiny_idefics_dir,
+                                                               tmp_path) -> None:
+    """The same CriticConfig on the same model trains the same critic, bit for bit, whatever
+    the process's random state was (a one-command pretraining and one resumed from a folder
+    reach it after different work)."""
+    from safetensors.torch import load_file
+
+    from vlmagent.pretrain.corpus import CorpusConfig
+    from vlmagent.pretrain.critic import CriticConfig, pretrain_critic
+
+    cfg = CriticConfig(samples=120, steps=6, batch_size=8, layers=1, lora_r=4, log_every=3)
+    weights = []
+    for i, before in enumerate((1, 2)):
+        model = tmp_path / f"m{i}"
+        shutil.copytree(tiny_idefics_dir, model)
+        torch.manual_seed(before)
+        torch.rand(before * 7)  # a different random state at the call
+        pretrain_critic(model, cfg, CorpusConfig(), render_size=32, log=lambda s: None)
+        weights.append({**load_file(str(model / CRITIC / "adapter_model.safetensors")),
+                        **load_file(str(model / CRITIC / VALUE_HEAD_FILE))})
+    assert weights[0].keys() == weights[1].keys() and weights[0]
+    for name, w in weights[0].items():
+        assert torch.equal(w, weights[1][name]), name
+
+
 @pytest.mark.parametrize("opts,said", [
     ('{"bogus": 1}', "--critic-options: unknown fields ['bogus']"),
     ('{"steps": 5}', "critic_options: unknown fields ['steps']")])

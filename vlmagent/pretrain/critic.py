@@ -99,11 +99,15 @@ def pretrain_critic(model_dir: str | Path, cfg: CriticConfig, corpus_cfg: Any,
     model_dir = Path(model_dir)
     corpus_cfg = dataclasses.replace(corpus_cfg, **cfg.corpus_overrides)
     t0 = time.perf_counter()
-    agent = VLMAgent.from_config(
-        VLMConfig(model=str(model_dir), critic="adapter", lora_layers=cfg.layers,
-                  lora_r=cfg.lora_r, pretrained_value_head=False, device="cpu",
-                  quantize="none", dtype="fp32"),
-        CRITIC_ACTIONS, seed=cfg.seed)
+    # The adapters' random init is seeded here, so the critic is the recipe's whatever ran
+    # before in the process (a one-command pretraining or a resumed one, the script alone).
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(cfg.seed)
+        agent = VLMAgent.from_config(
+            VLMConfig(model=str(model_dir), critic="adapter", lora_layers=cfg.layers,
+                      lora_r=cfg.lora_r, pretrained_value_head=False, device="cpu",
+                      quantize="none", dtype="fp32"),
+            CRITIC_ACTIONS, seed=cfg.seed)
     # Frames shrunk as pretraining's are (the processor's resize is then the identity);
     # a model without one input size (not Idefics v1) keeps the rendered frames.
     vision = getattr(agent.loaded.model.config, "vision_config", None)
