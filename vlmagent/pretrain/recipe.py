@@ -33,6 +33,7 @@ ANSWERS_STAGE: dict[str, Any] = {
     },
 }
 CRITIC_OPTIONS: dict[str, Any] = {
+    "layers": 4,
     "corpus_overrides": {
         "task_weights": {"action": 0.6, "generate": 0.13, "caption": 0.06, "spatial": 0.08,
                          "closer": 0.09, "compare": 0.0, "trap": 0.04},
