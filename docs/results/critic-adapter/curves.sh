@@ -7,9 +7,11 @@
 # checkpoints at 4,096 and 16,384 each against zero-shot on the same 100 episodes per seed
 # (bench/learning.py). From the repository root, one process per setting:
 #   bash docs/results/critic-adapter/curves.sh critic    # and: ... curves.sh default
+# MODEL and OUT (optional): another model folder, and the folder for its logs and curves/.
 set -e
 S=${1:?setting: critic or default}
-D=docs/results/critic-adapter
+M=${2:-docs/results/critic-adapter/v5}
+D=${3:-docs/results/critic-adapter}
 case $S in
   critic) EXTRA="--set critic=adapter" ;;
   default) EXTRA="" ;;
@@ -18,5 +20,5 @@ esac
 export OMP_NUM_THREADS=1
 for E in gotoredballgrey frozenlake fetch; do
     python bench/learning.py --env $E --seeds 1,2,3 --budgets 4096,16384 --episodes 100 \
-        --threads 1 --set model=$D/v5 $EXTRA --out $D/curves/$S > $D/curves-$S-$E.log
+        --threads 1 --set model=$M $EXTRA --out $D/curves/$S > $D/curves-$S-$E.log
 done

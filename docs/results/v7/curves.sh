@@ -1,23 +1,11 @@
 #!/bin/bash
-# Issue 30 part 2's learning curves for v7's critic: the default preset with the critic
-# shipped with the model (--critic adapter: its own adapters on all 4 layers and its head,
-# trained on the corpus: run.sh) against the default preset as it is (the shared critic, a
-# value head from scratch on the policy's detached features), the same model folder for
-# both, so the zero-shot policy is the same. One run per env and seed to 16,384 env steps,
-# the checkpoints at 4,096 and 16,384 each against zero-shot on the same 100 episodes per
-# seed (bench/learning.py); then `python bench/learning.py --pair A B`. From the repository
-# root, one process per setting:
+# Issue 30 part 2's learning curves for v7's critic: docs/results/critic-adapter/curves.sh
+# (the default preset with the critic shipped with the model, --critic adapter, against the
+# default preset as it is; one run per env and seed to 16,384 env steps, the checkpoints at
+# 4,096 and 16,384 each against zero-shot on the same 100 episodes per seed) on v7's folder,
+# the same for both settings; then `python bench/learning.py --pair A B`. From the
+# repository root, one process per setting (run here: default first, then the critic's
+# envs split over the two cores, the same commands):
 #   bash docs/results/v7/curves.sh critic    # and: ... curves.sh default
-set -e
-S=${1:?setting: critic or default}
-D=docs/results/v7
-case $S in
-  critic) EXTRA="--set critic=adapter" ;;
-  default) EXTRA="" ;;
-  *) echo "unknown setting $S" >&2; exit 2 ;;
-esac
-export OMP_NUM_THREADS=1
-for E in gotoredballgrey frozenlake fetch; do
-    python bench/learning.py --env $E --seeds 1,2,3 --budgets 4096,16384 --episodes 100 \
-        --threads 1 --set model=$D/model $EXTRA --out $D/curves/$S > $D/curves-$S-$E.log
-done
+exec bash docs/results/critic-adapter/curves.sh "${1:?setting: critic or default}" \
+    docs/results/v7/model docs/results/v7
