@@ -22,7 +22,8 @@ STAGE_FIELDS = ("samples", "steps", "batch_size", "lr", "warmup", "weight_decay"
 #: policy's answers, the comparison written first (``ahead_first``), with the answer's action
 #: weighted as an action sample's (the action-share run ``a38``:
 #: docs/results/action-share/run.sh); then the critic it ships, on the corpus with the grey
-#: rooms (docs/results/critic-adapter/grey-room.sh) and v5's task mix.
+#: rooms (docs/results/critic-adapter/grey-room.sh) and v5's task mix, its adapters on all
+#: four layers since v7 (docs/results/v7/: v6's two top layers read every env less well).
 ANSWERS_STAGE: dict[str, Any] = {
     "samples": 30000, "steps": 1500, "lr": 1e-3, "warmup": 50, "seed": 7,
     "decision_weight": 1.0,
