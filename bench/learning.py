@@ -250,7 +250,7 @@ def plot(outs: list[Path], figure: Path) -> None:
 def pair(a: Path, b: Path) -> list[dict[str, Any]]:
     """Two settings' curves (``--out`` folders) against each other: at each env and budget
     both have, A's returns minus B's on the same evaluation episodes (each seed's), pooled
-    over the seeds both have."""
+    over the seeds both have, and each seed's own mean difference."""
     from vlmagent.stats import paired_diff
 
     rows = []
@@ -263,19 +263,23 @@ def pair(a: Path, b: Path) -> list[dict[str, Any]]:
             y = next((q for q in pb["points"] if q["budget"] == x["budget"]), None)
             if y is None:
                 continue
-            ra, rb = [], []
+            ra, rb, each = [], [], {}
             seeds = {s["seed"]: s for s in y["per_seed"]}
             for s in x["per_seed"]:
                 if s["seed"] in seeds and "returns" in s and "returns" in seeds[s["seed"]]:
                     ra += s["returns"]
                     rb += seeds[s["seed"]]["returns"]
+                    each[s["seed"]] = float(np.mean(s["returns"])
+                                            - np.mean(seeds[s["seed"]]["returns"]))
             if not ra:
                 continue
             d = paired_diff(ra, rb)
-            rows.append({"env": ca.parent.name, "budget": x["budget"], **d.to_dict()})
+            rows.append({"env": ca.parent.name, "budget": x["budget"], **d.to_dict(),
+                         "per_seed": each})
             print(f"{ca.parent.name} at {x['budget']} steps: {a.name} {d.mean_a:.3f}, {b.name} "
                   f"{d.mean_b:.3f}, A - B {d.mean_diff:+.3f} (t {d.t:.2f}, 95% CI "
-                  f"[{d.ci95[0]:+.3f}, {d.ci95[1]:+.3f}], n {d.n})", flush=True)
+                  f"[{d.ci95[0]:+.3f}, {d.ci95[1]:+.3f}], n {d.n}; each seed "
+                  + ", ".join(f"{k} {v:+.3f}" for k, v in each.items()) + ")", flush=True)
     return rows
 
 

@@ -11,9 +11,9 @@ from vlmagent.evaluate import evaluate
 from vlmagent.models.loading import bundled_model_dir, load_model
 
 #: Episodes per benchmark (fixed evaluation seeds, seed 0), and whether the paired
-#: difference zero-shot - random must also exceed two standard errors. v6 (2026-12-25) at
-#: 200 episodes: FrozenLake 0.840 vs 0.000, Fetch 0.931 vs 0.296, GoToRedBallGrey 0.512 vs
-#: 0.403 (v5's 0.530 had t 4.7). Until v4 the Fetch edge was small (t 1.3 at 200 episodes)
+#: difference zero-shot - random must also exceed two standard errors. v7 (v6's policy,
+#: 2026-12-25) at 200 episodes: FrozenLake 0.840 vs 0.000, Fetch 0.931 vs 0.296,
+#: GoToRedBallGrey 0.512 vs 0.403 (v5's 0.530 had t 4.7). Until v4 the Fetch edge was small (t 1.3 at 200 episodes)
 #: and only the mean was asserted there.
 EPISODES = {"frozenlake": (20, True), "fetch": (40, True), "gotoredballgrey": (80, True)}
 

@@ -7,6 +7,8 @@
 # copy of v6 without its critic; then the same bench/critic.py reading. From the repository
 # root:
 #   bash docs/results/v6/critic-layers4.sh
+# Run at d8add21, before pretrain_critic seeded its adapters' init (65c6b21): today's code
+# trains another critic from these settings (v7's is the seeded one: docs/results/v7/).
 set -e
 D=docs/results/v6
 M=$D/critic-layers4
